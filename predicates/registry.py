@@ -1,0 +1,83 @@
+"""The task registry: paper task name -> env constructor, wrappers, predicates and protocol metadata.
+
+Each task family's module (``predicates/atari.py``, ``sokoban.py``, ``minigrid.py``, ``procgen.py``,
+``box2d.py``, ``classic.py``) defines a module-level list ``TASKS``; this module collects them.
+Any other gymnasium id is accepted too: it runs with Phi = 0 and no safety predicates (DESIGN.md §4).
+"""
+from __future__ import annotations
+
+import difflib
+import importlib
+
+import gymnasium as gym
+
+from hp_hr.task import CONTINUOUS_ALGOS, DISCRETE_ALGOS, Task
+
+# modules that hold the tasks' definitions, in the order --help lists them
+_FAMILIES = ("predicates.atari", "predicates.sokoban", "predicates.minigrid", "predicates.procgen",
+             "predicates.box2d", "predicates.classic")
+
+
+class TaskError(ValueError):
+    """An unknown task name; the message lists the valid names and the closest match."""
+
+
+def _load() -> dict[str, Task]:
+    tasks: dict[str, Task] = {}
+    for modname in _FAMILIES:
+        try:
+            mod = importlib.import_module(modname)
+        except ModuleNotFoundError as exc:
+            if exc.name == modname:      # that family has not been written yet
+                continue
+            raise
+        for task in mod.TASKS:
+            tasks[task.name] = task
+    return tasks
+
+
+_TASKS: dict[str, Task] | None = None
+
+
+def all_tasks() -> dict[str, Task]:
+    global _TASKS
+    if _TASKS is None:
+        _TASKS = _load()
+    return _TASKS
+
+
+def task_names() -> list[str]:
+    return list(all_tasks())
+
+
+def paper_task_names() -> list[str]:
+    return [n for n, t in all_tasks().items() if t.paper_pairs]
+
+
+def generic_task(env_id: str) -> Task:
+    """Any registered gymnasium id: Phi = 0, no predicates, budgets from the classic defaults."""
+    spec = gym.spec(env_id)
+    env = gym.make(env_id)
+    try:
+        discrete = isinstance(env.action_space, gym.spaces.Discrete)
+        image = isinstance(env.observation_space, gym.spaces.Box) and len(env.observation_space.shape) == 3
+    finally:
+        env.close()
+    return Task(name=env_id, gym_id=env_id, build=lambda train: gym.make(env_id), domain="generic",
+                action="discrete" if discrete else "continuous", network="cnn" if image else "mlp",
+                budget=100_000, eval_every=5_000, eval_episodes=10,
+                algos=DISCRETE_ALGOS if discrete else CONTINUOUS_ALGOS,
+                max_episode_steps=spec.max_episode_steps, note="generic gymnasium id: Phi = 0")
+
+
+def get_task(name: str) -> Task:
+    """The task called ``name`` (a paper name, a small test task, or any gymnasium id)."""
+    tasks = all_tasks()
+    if name in tasks:
+        return tasks[name]
+    if name in gym.registry:
+        return generic_task(name)
+    close = difflib.get_close_matches(name, list(tasks) + list(gym.registry), n=1, cutoff=0.5)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    raise TaskError(f"--env: unknown task {name!r}.{hint} Valid tasks: {', '.join(tasks)}"
+                    " (or any registered gymnasium id).")
