@@ -120,19 +120,18 @@ class PredicateWrapper(gym.Wrapper):
 # Shaping (Sec. III-B) with the episodic reading of DESIGN.md §2
 # --------------------------------------------------------------------------------------------
 
-def _final_field(info: dict, key: str, done_mask: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """``info[key]`` of each sub-env, taken from ``final_info`` where that sub-env's episode ended.
+def final_info_field(info: dict, key: str, done: np.ndarray, default: float = 0.0) -> np.ndarray:
+    """``info[key]`` per sub-env of a vector env, taking the final step's value where an episode ended.
 
     With gymnasium's SAME_STEP autoreset the observation (and ``info``) returned for an ended
     sub-env already belong to the next episode; the real final ones sit in ``info["final_info"]``.
     """
-    out = np.array(fallback, dtype=np.float64, copy=True)
+    done = np.asarray(done, dtype=bool)
+    out = np.array(info[key], copy=True) if key in info else np.full(done.shape, default)
     final = info.get("final_info")
-    if final is not None and done_mask.any() and key in final:
-        mask = final.get("_" + key, done_mask)
-        vals = np.asarray(final[key], dtype=np.float64)
-        sel = done_mask & np.asarray(mask, dtype=bool)
-        out[sel] = vals[sel]
+    if final is not None and key in final and done.any():
+        sel = done & np.asarray(final.get("_" + key, done), dtype=bool)
+        out[sel] = np.asarray(final[key])[sel]
     return out
 
 
@@ -153,8 +152,7 @@ def next_potential(info: dict, terminated: np.ndarray, truncated: np.ndarray) ->
     """
     terminated = np.asarray(terminated, dtype=bool)
     truncated = np.asarray(truncated, dtype=bool)
-    phi = vector_phi(info, terminated.shape[0])
-    phi = _final_field(info, "phi", terminated | truncated, phi)
+    phi = final_info_field(info, "phi", terminated | truncated).astype(np.float64)
     phi[terminated] = 0.0
     return phi
 

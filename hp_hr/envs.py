@@ -1,0 +1,41 @@
+"""Vector envs with same-step autoreset, so no final observation is ever lost (DESIGN.md §2).
+
+With ``AutoresetMode.SAME_STEP`` an env whose episode ended returns the *next* episode's first
+observation at once, and puts the real final observation in ``info["final_obs"]``.  Learners that
+bootstrap at time limits read it through ``real_next_obs``.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from hp_hr.potential import final_info_field  # noqa: F401  (re-exported for learners)
+from hp_hr.task import Task
+
+
+def make_vector_env(task: Task, num_envs: int, seed: int, train: bool = True,
+                    alpha: Sequence[float] | None = None, with_predicates: bool = True) -> gym.vector.VectorEnv:
+    """``num_envs`` copies of the task in one process (SyncVectorEnv beats Async on 2 cores).
+
+    Sub-env i is seeded with ``seed + i`` at the first reset, which the caller makes with
+    ``envs.reset(seed=seed)``; the action space is seeded too.
+    """
+    fns = [lambda: task.make_env(train=train, alpha=alpha, with_predicates=with_predicates)
+           for _ in range(num_envs)]
+    envs = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs.action_space.seed(seed)
+    return envs
+
+
+def real_next_obs(next_obs: np.ndarray, info: dict, done: np.ndarray) -> np.ndarray:
+    """The true s' of each transition: ``next_obs`` except where an episode ended, where it is the
+    final observation from ``info["final_obs"]`` (a copy; ``next_obs`` is not modified)."""
+    done = np.asarray(done, dtype=bool)
+    if not done.any() or "final_obs" not in info:
+        return next_obs
+    out = np.array(next_obs, copy=True)
+    for i in np.nonzero(done & np.asarray(info["_final_obs"], dtype=bool))[0]:
+        out[i] = info["final_obs"][i]
+    return out

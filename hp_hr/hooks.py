@@ -1,0 +1,75 @@
+"""The HP hook an algorithm calls at its sampling line: sub-scores -> HP(s, .) (Sec. III-A).
+
+One object bundles the prior (normaliser and weights), the hashed memory and the task's lookahead,
+so an algorithm file reads
+
+    hp, h_hat = hook.scores(obs, advantage, info, phi_s)          # [B, A] and [B, A, 4]
+    action    = sample(hook.prior.bias_logits(logits, hp, beta_t))
+    ...
+    hook.observe(obs, action, delta, reward, phi_s, phi_next, violation)   # after the TD errors
+
+When the prior is off (beta0 = 0) the algorithm does not call the hook at all, so a base run and an
+H-variant with beta0 = lambda = 0 execute the same operations and draw the same random numbers.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from hp_hr.memory import HashedMemory
+from hp_hr.prior import HeuristicPrior
+from hp_hr.subscores import lookahead_from_info, progress_signal, raw_subscores
+
+
+class PriorHook:
+    def __init__(self, args, obs_space: spaces.Space, action_space: spaces.Space, device: str = "cpu",
+                 memory_size: int = 2 ** 18, memory_bits: int = 32):
+        self.prior = HeuristicPrior(args.weights_v)
+        self.eta, self.kappa = args.eta, args.kappa
+        self.device = device
+        obs_dim = int(np.prod(obs_space.shape))
+        scale = 1.0 / 255.0 if obs_space.dtype == np.uint8 else 1.0
+        if isinstance(action_space, spaces.Discrete):
+            self.n_actions = int(action_space.n)
+            self.candidates = np.arange(self.n_actions)
+            self.memory = HashedMemory(obs_dim, bits=memory_bits, size=memory_size, seed=args.seed + 1,
+                                       obs_scale=scale)
+        else:
+            self.n_actions = None
+            self.candidates = None
+            self.memory = HashedMemory(obs_dim, bits=memory_bits, size=memory_size, seed=args.seed + 1,
+                                       obs_scale=scale, action_low=action_space.low, action_high=action_space.high)
+
+    def raw(self, obs: np.ndarray, advantage: np.ndarray, info: dict | None = None,
+            phi_s: np.ndarray | None = None, candidates: np.ndarray | None = None) -> np.ndarray:
+        """Raw sub-scores ``[B, A, 4]`` for the candidate actions (all discrete actions by default,
+        or per-state ``candidates [B, K, D]`` for continuous control)."""
+        cand = self.candidates if candidates is None else candidates
+        stats = self.memory.query(obs, cand)
+        la = (None, None, None)
+        if info is not None and candidates is None and "la_reward" in info:
+            la = lookahead_from_info(info, self.n_actions, len(obs))
+        return raw_subscores(stats, advantage, self.eta, self.kappa, la[0], la[1], la[2], phi_s)
+
+    def scores(self, obs: np.ndarray, advantage: np.ndarray, info: dict | None = None,
+               phi_s: np.ndarray | None = None, candidates: np.ndarray | None = None,
+               update: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """(HP ``[B, A]``, h_hat ``[B, A, 4]``) as float32 tensors on the learner's device."""
+        raw = torch.as_tensor(self.raw(obs, advantage, info, phi_s, candidates), dtype=torch.float32,
+                              device=self.device)
+        return self.prior(raw, update=update)
+
+    def observe(self, obs: np.ndarray, actions: np.ndarray, delta: np.ndarray, reward: np.ndarray,
+                phi_s: np.ndarray, phi_next: np.ndarray, violation: np.ndarray,
+                next_qvar: np.ndarray | None = None) -> None:
+        """Feed the memory with transitions and the TD errors the learner computed for them."""
+        self.memory.update(obs, actions, delta, progress_signal(reward, phi_s, phi_next),
+                           np.asarray(violation, dtype=np.float64), next_qvar)
+
+    def state_dict(self) -> dict:
+        return {"prior": self.prior.state_dict(), "memory": self.memory.state_dict()}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.prior.load_state_dict(d["prior"])
+        self.memory.load_state_dict(d["memory"])

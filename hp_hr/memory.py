@@ -1,0 +1,141 @@
+"""The experience-statistics memory behind the sub-scores (DESIGN.md §3, source 2).
+
+The sub-scores of Sec. III-A need, for every *candidate* action, quantities about an outcome that
+has not happened yet: the variance of the TD error, the near-term progress, the visit count, the
+rate of safety violations.  Where no exact model exists we estimate them from experience in a
+fixed-size table keyed by (SimHash(s), a):
+
+* SimHash (Tang et al., 2017): the k-bit sign pattern of a fixed random projection of the flattened
+  observation, so that similar states share a row;
+* continuous actions are binned per dimension (``bins`` bins on [-1, 1] after rescaling), and the
+  bin pattern is the action key;
+* the key (code, action) is hashed into ``size`` slots.  Collisions merge statistics; memory stays
+  bounded at ``size * 6 * 8`` bytes (12.6 MB at the default 2**18 slots).
+
+Each slot keeps, with exact Welford/Chan updates:
+``count``, the mean and M2 of the TD error delta, the mean progress ``r + max(Phi(s') - Phi(s), 0)``,
+the violation rate, and the mean spread ``Var_a' Q(s', a')`` of the next state's values (when the
+learner has a Q function; 0 otherwise).  The projection uses its own generator: the memory never
+touches the global random streams, so turning HP on or off changes no other random draw.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_MIX = np.uint64(0x9E3779B97F4A7C15)  # an odd 64-bit constant (golden ratio) for multiplicative hashing
+
+
+@dataclass
+class SlotStats:
+    """Statistics of a batch of (state, action) keys, arrays of shape ``[B, A]``."""
+
+    count: np.ndarray
+    delta_mean: np.ndarray
+    delta_var: np.ndarray
+    progress: np.ndarray
+    violation: np.ndarray
+    next_qvar: np.ndarray
+
+
+class HashedMemory:
+    """Fixed-size table of per-(SimHash(s), a) statistics; vectorised over the batch."""
+
+    FIELDS = ("count", "delta_mean", "delta_m2", "progress", "violation", "next_qvar")
+
+    def __init__(self, obs_dim: int, bits: int = 32, size: int = 2 ** 18, seed: int = 12345,
+                 obs_scale: float = 1.0, action_bins: int = 5, action_low=None, action_high=None):
+        if not 1 <= bits <= 62:
+            raise ValueError(f"memory bits: expected 1..62, got {bits}")
+        rng = np.random.default_rng(seed)
+        self.proj = rng.standard_normal((obs_dim, bits)).astype(np.float32)
+        self.powers = (np.uint64(1) << np.arange(bits, dtype=np.uint64))
+        self.size = int(size)
+        self.obs_scale = float(obs_scale)
+        self.table = np.zeros((len(self.FIELDS), self.size), dtype=np.float64)
+        self.action_bins = action_bins
+        self.action_low = None if action_low is None else np.asarray(action_low, dtype=np.float64)
+        self.action_high = None if action_high is None else np.asarray(action_high, dtype=np.float64)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.table.nbytes + self.proj.nbytes)
+
+    # ---- keys ------------------------------------------------------------------------------
+    def codes(self, obs: np.ndarray) -> np.ndarray:
+        """SimHash codes ``[B]`` (uint64) of a batch of observations."""
+        x = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
+        if self.obs_scale != 1.0:
+            x = x * np.float32(self.obs_scale)
+        bits = (x @ self.proj) > 0
+        return (bits.astype(np.uint64) * self.powers).sum(axis=1, dtype=np.uint64)
+
+    def action_keys(self, actions: np.ndarray) -> np.ndarray:
+        """Integer action keys: a discrete action is its own key; a continuous one its bin pattern."""
+        a = np.asarray(actions)
+        if self.action_low is None:
+            return a.astype(np.uint64)
+        unit = (a - self.action_low) / (self.action_high - self.action_low)          # [..., D] in [0, 1]
+        bins = np.clip((unit * self.action_bins).astype(np.int64), 0, self.action_bins - 1)
+        radix = self.action_bins ** np.arange(bins.shape[-1], dtype=np.int64)
+        return (bins * radix).sum(-1).astype(np.uint64)
+
+    def slots(self, codes: np.ndarray, action_keys: np.ndarray) -> np.ndarray:
+        """Slot index of each (code, action key); shapes broadcast."""
+        with np.errstate(over="ignore"):
+            h = (codes * _MIX) ^ (action_keys + np.uint64(1)) * np.uint64(0xBF58476D1CE4E5B9)
+            h ^= h >> np.uint64(31)
+        return (h % np.uint64(self.size)).astype(np.int64)
+
+    # ---- update ----------------------------------------------------------------------------
+    def update(self, obs: np.ndarray, actions: np.ndarray, delta: np.ndarray, progress: np.ndarray,
+               violation: np.ndarray, next_qvar: np.ndarray | None = None) -> None:
+        """Absorb a batch of transitions.  Repeated keys in one batch are merged exactly (Chan)."""
+        idx = self.slots(self.codes(obs), self.action_keys(actions))
+        vals = np.stack([np.asarray(delta, np.float64), np.asarray(progress, np.float64),
+                         np.asarray(violation, np.float64),
+                         np.zeros(len(idx)) if next_qvar is None else np.asarray(next_qvar, np.float64)])
+        uniq, inv, n_b = np.unique(idx, return_inverse=True, return_counts=True)
+        n_b = n_b.astype(np.float64)
+        sums = np.zeros((4, len(uniq)))
+        for row in range(4):
+            np.add.at(sums[row], inv, vals[row])
+        means_b = sums / n_b
+        d_dev = vals[0] - means_b[0][inv]
+        m2_b = np.zeros(len(uniq))
+        np.add.at(m2_b, inv, d_dev ** 2)
+
+        t = self.table
+        n_a = t[0, uniq]
+        n = n_a + n_b
+        diff = means_b[0] - t[1, uniq]
+        t[2, uniq] = t[2, uniq] + m2_b + diff ** 2 * n_a * n_b / n
+        t[1, uniq] = t[1, uniq] + diff * n_b / n
+        for field, row in ((3, 1), (4, 2), (5, 3)):
+            t[field, uniq] = t[field, uniq] + (means_b[row] - t[field, uniq]) * n_b / n
+        t[0, uniq] = n
+
+    # ---- query -----------------------------------------------------------------------------
+    def query(self, obs: np.ndarray, actions: np.ndarray) -> SlotStats:
+        """Statistics for every candidate action of every state.
+
+        ``actions``: ``[A]`` (the same discrete candidates for all states, e.g. ``arange(n)``) or
+        ``[B, A, ...]`` per-state candidates (continuous: ``[B, K, D]``).
+        """
+        codes = self.codes(obs)[:, None]                                     # [B, 1]
+        keys = self.action_keys(actions)
+        keys = keys[None, :] if keys.ndim == 1 else keys                     # [B or 1, A]
+        idx = self.slots(codes, keys)                                        # [B, A]
+        rows = self.table[:, idx]                                            # [6, B, A]
+        count = rows[0]
+        var = np.where(count > 1, rows[2] / np.maximum(count, 1), 0.0)
+        return SlotStats(count=count, delta_mean=rows[1], delta_var=var, progress=rows[3],
+                         violation=rows[4], next_qvar=rows[5])
+
+    def state_dict(self) -> dict:
+        return {"table": self.table.copy(), "proj": self.proj.copy()}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.table = np.array(d["table"], dtype=np.float64)
+        self.proj = np.array(d["proj"], dtype=np.float32)

@@ -1,0 +1,157 @@
+"""HP: the heuristic policy prior (paper Sec. III-A) and its log-odds decomposition (Sec. III-D).
+
+From raw sub-scores ``h[b, a, k]`` (k = sama, dana, bheda, danda; built in ``hp_hr/subscores.py``):
+
+    h_hat_k(s, a) = clip((h_k(s, a) - mu_k) / sigma_k, -1, 1)        online z-score, then clip
+    HP(s, a)      = sum_k w_k * h_hat_k(s, a)                         w on the simplex
+    pi'(a | s)    = pi(a | s) exp(beta_t HP(s, a)) / Z_s               i.e. logits' = logits + beta_t HP
+
+and the audit identity of Sec. III-D, which ``decompose`` returns term by term:
+
+    log pi'(a|s) - log pi(a|s) = sum_k beta_t w_k h_hat_k(s, a) - log Z_s,
+    log Z_s = log sum_a' pi(a'|s) exp(beta_t HP(s, a')).
+
+Everything is vectorised over batch and actions (torch); nothing here draws random numbers except
+``sample``, which uses the generator it is given.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from hp_hr.potential import check_simplex
+
+COMPONENTS = ("sama", "dana", "bheda", "danda")
+
+
+def prior_weights(weights: Sequence[float] = (0.25, 0.25, 0.25, 0.25),
+                  drop: str | Sequence[str] | None = None) -> np.ndarray:
+    """Validated simplex weights over the four components, optionally with components dropped.
+
+    ``drop`` ("bheda", or a list) sets those w_k to 0 and renormalises the rest (Sec. IV-G,
+    component drops).  Dropping every component is an error.
+    """
+    w = check_simplex(weights, len(COMPONENTS), "--weights")
+    if drop:
+        names = [drop] if isinstance(drop, str) else list(drop)
+        for name in names:
+            if name not in COMPONENTS:
+                raise ValueError(f"--drop: unknown component {name!r}; choose from {', '.join(COMPONENTS)}")
+            w[COMPONENTS.index(name)] = 0.0
+        if w.sum() <= 0:
+            raise ValueError(f"--drop: dropping {names} leaves no component with positive weight")
+        w = w / w.sum()
+    return w
+
+
+class RunningNorm:
+    """Per-component running mean and variance (Chan et al.'s parallel update), for the z-scores.
+
+    ``update`` takes a batch ``[..., K]``; every entry counts as one sample of its component.
+    ``frozen`` stops updates (e.g. for evaluation or a replayed audit).
+    """
+
+    def __init__(self, k: int, eps: float = 1e-8):
+        self.mean = np.zeros(k, dtype=np.float64)
+        self.var = np.ones(k, dtype=np.float64)
+        self.count = 0.0
+        self.eps = eps
+        self.frozen = False
+
+    def update(self, x: np.ndarray) -> None:
+        if self.frozen:
+            return
+        x = np.asarray(x, dtype=np.float64).reshape(-1, self.mean.shape[0])
+        n = x.shape[0]
+        if n == 0:
+            return
+        b_mean, b_var = x.mean(axis=0), x.var(axis=0)
+        tot = self.count + n
+        delta = b_mean - self.mean
+        m2 = self.var * self.count + b_var * n + delta ** 2 * self.count * n / tot
+        self.mean = self.mean + delta * n / tot
+        self.var = m2 / tot
+        self.count = tot
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.var + self.eps)
+
+    def state_dict(self) -> dict:
+        return {"mean": self.mean.tolist(), "var": self.var.tolist(), "count": self.count}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.mean = np.asarray(d["mean"], dtype=np.float64)
+        self.var = np.asarray(d["var"], dtype=np.float64)
+        self.count = float(d["count"])
+
+
+@dataclass
+class Decomposition:
+    """The audit trail of one batch of decisions (Sec. III-D)."""
+
+    contrib: torch.Tensor     # [B, A, K]  beta_t * w_k * h_hat_k(s, a)
+    log_z: torch.Tensor       # [B]        log sum_a pi(a|s) exp(beta_t HP(s, a))
+    log_odds: torch.Tensor    # [B, A]     log pi'(a|s) - log pi(a|s)
+
+
+class HeuristicPrior:
+    """Normalise raw sub-scores, weight them, and bias logits (Sec. III-A)."""
+
+    def __init__(self, weights: Sequence[float] = (0.25, 0.25, 0.25, 0.25),
+                 drop: str | Sequence[str] | None = None, clip: float = 1.0):
+        self.w = prior_weights(weights, drop)
+        self.w_t = torch.as_tensor(self.w, dtype=torch.float32)
+        self.clip = clip
+        self.norm = RunningNorm(len(COMPONENTS))
+
+    def normalise(self, raw: torch.Tensor, update: bool = True) -> torch.Tensor:
+        """h_hat = clip((h - mu) / sigma, -1, 1); ``raw`` is ``[B, A, K]``.
+
+        With ``update`` the running statistics first absorb this batch (online z-score).
+        """
+        if update:
+            self.norm.update(raw.detach().cpu().numpy())
+        mu = torch.as_tensor(self.norm.mean, dtype=raw.dtype, device=raw.device)
+        sd = torch.as_tensor(self.norm.std, dtype=raw.dtype, device=raw.device)
+        return torch.clamp((raw - mu) / sd, -self.clip, self.clip)
+
+    def score(self, h_hat: torch.Tensor) -> torch.Tensor:
+        """HP(s, a) = sum_k w_k h_hat_k(s, a): ``[B, A, K] -> [B, A]``."""
+        return h_hat @ self.w_t.to(h_hat.device, h_hat.dtype)
+
+    def __call__(self, raw: torch.Tensor, update: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """(HP [B, A], h_hat [B, A, K]) from raw sub-scores."""
+        h_hat = self.normalise(raw, update)
+        return self.score(h_hat), h_hat
+
+    @staticmethod
+    def bias_logits(logits: torch.Tensor, hp: torch.Tensor, beta: float) -> torch.Tensor:
+        """logits + beta_t * HP: the logits of pi' (Sec. III-A).  beta = 0 returns ``logits`` itself."""
+        if beta == 0.0:
+            return logits
+        return logits + beta * hp
+
+    def decompose(self, logits: torch.Tensor, h_hat: torch.Tensor, beta: float) -> Decomposition:
+        """Per-component contributions and log Z such that their sum is log pi' - log pi exactly."""
+        contrib = beta * h_hat * self.w_t.to(h_hat.device, h_hat.dtype)
+        logp = torch.log_softmax(logits, dim=-1)
+        log_z = torch.logsumexp(logp + contrib.sum(-1), dim=-1)
+        log_odds = torch.log_softmax(logits + contrib.sum(-1), dim=-1) - logp
+        return Decomposition(contrib=contrib, log_z=log_z, log_odds=log_odds)
+
+    def state_dict(self) -> dict:
+        return {"w": self.w.tolist(), "norm": self.norm.state_dict()}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.norm.load_state_dict(d["norm"])
+
+
+def kl_biased_vs_base(logits: torch.Tensor, biased_logits: torch.Tensor) -> torch.Tensor:
+    """Mean KL(pi' || pi_theta) over the batch: how off-policy the HP-biased data is (Alg. 2 note)."""
+    lp_b = torch.log_softmax(biased_logits, -1)
+    lp = torch.log_softmax(logits, -1)
+    return (lp_b.exp() * (lp_b - lp)).sum(-1).mean()

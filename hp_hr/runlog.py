@@ -1,0 +1,270 @@
+"""Run folders, evaluation, early stopping and the progress bar: what every algorithm shares and what
+is not learning logic (DESIGN.md §1).  The folder layout is a contract the analysis relies on:
+
+    <out>/<task>/<algo>[+<tag>]/seed<k>/
+        config.json    every argument, package versions, git commit, machine
+        evals.csv      step,return_mean,return_std,episodes,beta,wall_s      (one row per evaluation)
+        train.csv      step,episode_return,episode_length,sps,<algorithm metrics>
+        summary.json   written atomically at the end: its presence means the run finished
+
+Evaluation (Sec. V-C): deterministic actions, native rewards, no prior, on envs of their own with
+their own seeds (``seed + 10_000 + k`` for episode k, the same episodes at every evaluation).
+Early stopping (Sec. V-C): stop when the smoothed evaluation return has not improved for
+``patience_frac`` (10%) of the budget.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from hp_hr.task import Task
+
+EVAL_FIELDS = ("step", "return_mean", "return_std", "episodes", "beta", "wall_s")
+TRAIN_FIELDS = ("step", "episode_return", "episode_length", "sps")
+EVAL_SEED_OFFSET = 10_000
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write JSON to a temporary file in the same folder, fsync it, then rename it into place."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(obj, fh, indent=2, sort_keys=True, default=str)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("torch", "gymnasium", "numpy", "ale-py", "minigrid", "scipy", "box2d", "procgen-mirror"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def git_commit() -> str:
+    try:
+        here = Path(__file__).resolve().parent
+        res = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=here, capture_output=True, text=True, timeout=5)
+        return res.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "") if res.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def run_dir(out: str | Path, task: str, algo: str, seed: int, tag: str = "") -> Path:
+    safe_task = task.replace("/", "_")
+    return Path(out) / safe_task / (algo + (f"+{tag}" if tag else "")) / f"seed{seed}"
+
+
+class CsvLog:
+    """Append-only CSV with a fixed header; each row is written with one call and flushed."""
+
+    def __init__(self, path: Path, fields: Sequence[str]):
+        self.fields = tuple(fields)
+        new = not path.exists() or path.stat().st_size == 0
+        self.fh = open(path, "a", newline="")
+        if new:
+            self._write(self.fields)
+
+    def _write(self, values) -> None:
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerow(values)
+        self.fh.write(buf.getvalue())
+        self.fh.flush()
+
+    def row(self, **values) -> None:
+        self._write([_fmt(values.get(f, "")) for f in self.fields])
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v)) if math.isfinite(v) else str(float(v))
+    return str(v)
+
+
+class EarlyStopper:
+    """No improvement of the smoothed evaluation return for ``patience`` steps -> stop (Sec. V-C)."""
+
+    def __init__(self, patience: int, smooth: int = 3):
+        self.patience = patience
+        self.smooth = smooth
+        self.history: list[float] = []
+        self.best = -math.inf
+        self.best_step = 0
+
+    def update(self, step: int, value: float) -> bool:
+        self.history.append(value)
+        smoothed = float(np.mean(self.history[-self.smooth:]))
+        if smoothed > self.best:
+            self.best, self.best_step = smoothed, step
+        return step - self.best_step >= self.patience
+
+
+class Run:
+    """The lifecycle of one training run: folder, logs, evaluation, early stopping, summary.
+
+    An algorithm file calls, in order: ``Run(args, task)``, ``start()`` just before the first
+    ``reset``, ``track(rewards, terminated, truncated, step)`` after every vector step,
+    ``maybe_evaluate(step, policy, beta)`` whenever convenient, ``log(step, **metrics)`` for its
+    losses, and ``finish(step)`` at the end.  ``should_stop`` turns True when early stopping fires.
+    """
+
+    def __init__(self, args: Any, task: Task, metrics: Sequence[str] = ()):
+        self.args = args
+        self.task = task
+        self.total = int(args.total_steps)
+        self.dir = run_dir(args.out, task.name, args.algo, args.seed, getattr(args, "tag", ""))
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for name in ("evals.csv", "train.csv", "summary.json"):
+            (self.dir / name).unlink(missing_ok=True)
+        config = {"args": dataclasses.asdict(args) if dataclasses.is_dataclass(args) else vars(args),
+                  "task": {"name": task.name, "gym_id": task.gym_id, "domain": task.domain,
+                           "network": task.network, "note": task.note,
+                           "predicates": list(task.predicate_names)},
+                  "versions": versions(), "git_commit": git_commit(),
+                  "machine": {"node": platform.node(), "platform": platform.platform(),
+                              "processor": platform.processor(), "cpus": os.cpu_count()},
+                  "command": sys.argv}
+        write_json_atomic(self.dir / "config.json", config)
+        self.evals = CsvLog(self.dir / "evals.csv", EVAL_FIELDS)
+        self.train = CsvLog(self.dir / "train.csv", TRAIN_FIELDS + tuple(metrics))
+        self.eval_every = int(args.eval_every)
+        self.next_eval = 0
+        self.eval_history: list[tuple[int, float]] = []
+        self.stopper = EarlyStopper(max(1, int(args.patience_frac * self.total))) if args.early_stop else None
+        self.should_stop = False
+        self.early_stopped = False
+        self._eval_envs = None
+        self._ep_ret: np.ndarray | None = None
+        self._ep_len: np.ndarray | None = None
+        self.t0 = None
+        self._last_step, self._last_time = 0, None
+        self.sps = 0.0
+        self.bar = None
+        if not args.quiet:
+            from tqdm import tqdm
+            self.bar = tqdm(total=self.total, file=sys.stderr, unit="step", dynamic_ncols=True,
+                            desc=f"{args.algo} {task.name} s{args.seed}")
+
+    # ---- timing and training-episode statistics ---------------------------------------------
+    def start(self) -> None:
+        """Start the wall clock (Sec. IV-H: from the first reset to the final update)."""
+        self.t0 = self._last_time = time.perf_counter()
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0 if self.t0 is not None else 0.0
+
+    def track(self, rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, step: int) -> None:
+        """Accumulate the training reward per sub-env (before shaping; clipped on Atari) and log
+        every finished episode to train.csv."""
+        rewards = np.asarray(rewards, dtype=np.float64)
+        if self._ep_ret is None:
+            self._ep_ret = np.zeros_like(rewards)
+            self._ep_len = np.zeros(rewards.shape, dtype=np.int64)
+        self._ep_ret += rewards
+        self._ep_len += 1
+        done = np.logical_or(terminated, truncated)
+        for i in np.nonzero(done)[0]:
+            self.train.row(step=step, episode_return=self._ep_ret[i], episode_length=self._ep_len[i],
+                           sps=round(self.sps, 1))
+            self._ep_ret[i] = 0.0
+            self._ep_len[i] = 0
+        self._progress(step)
+
+    def log(self, step: int, **metrics: float) -> None:
+        """One row of algorithm metrics (losses, KL, ...) in train.csv."""
+        self.train.row(step=step, sps=round(self.sps, 1), **metrics)
+
+    def _progress(self, step: int, force: bool = False) -> None:
+        now = time.perf_counter()
+        if self._last_time is not None and (force or now - self._last_time > 1.0):
+            self.sps = (step - self._last_step) / max(now - self._last_time, 1e-9)
+            if self.bar is not None:
+                self.bar.update(step - self.bar.n)
+                last = self.eval_history[-1][1] if self.eval_history else float("nan")
+                self.bar.set_postfix(sps=f"{self.sps:.0f}", eval=f"{last:.2f}", refresh=False)
+            self._last_step, self._last_time = step, now
+
+    # ---- evaluation ------------------------------------------------------------------------
+    def eval_due(self, step: int) -> bool:
+        return step >= self.next_eval
+
+    def maybe_evaluate(self, step: int, policy: Callable[[np.ndarray], np.ndarray], beta: float = 0.0) -> bool:
+        """Evaluate when the schedule says so; returns True if it did."""
+        if not self.eval_due(step):
+            return False
+        while self.next_eval <= step:
+            self.next_eval += self.eval_every
+        returns = self.evaluate(policy)
+        mean, std = float(np.mean(returns)), float(np.std(returns))
+        self.evals.row(step=step, return_mean=mean, return_std=std, episodes=len(returns),
+                       beta=beta, wall_s=round(self.elapsed(), 3))
+        self.eval_history.append((step, mean))
+        if self.bar is not None:
+            self.bar.set_postfix(sps=f"{self.sps:.0f}", eval=f"{mean:.2f}", beta=f"{beta:.3f}", refresh=False)
+        if self.stopper is not None and self.stopper.update(step, mean) and step < self.total:
+            self.should_stop = self.early_stopped = True
+        return True
+
+    def evaluate(self, policy: Callable[[np.ndarray], np.ndarray]) -> list[float]:
+        """``eval_episodes`` episodes, one per env of a vector env, each from its own seed."""
+        import gymnasium as gym
+        n = int(self.args.eval_episodes)
+        if self._eval_envs is None:
+            fns = [lambda: self.task.make_env(train=False, with_predicates=False) for _ in range(n)]
+            self._eval_envs = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        envs = self._eval_envs
+        obs, _ = envs.reset(seed=self.args.seed + EVAL_SEED_OFFSET)
+        returns = np.zeros(n)
+        running = np.ones(n, dtype=bool)
+        while running.any():
+            action = policy(obs)
+            obs, reward, terminated, truncated, _ = envs.step(action)
+            returns += np.where(running, reward, 0.0)
+            running &= ~np.logical_or(terminated, truncated)
+        return returns.tolist()
+
+    # ---- the end ---------------------------------------------------------------------------
+    def finish(self, step: int, status: str = "finished", reason: str = "", **extra: Any) -> dict:
+        """Close the logs and write summary.json atomically (the mark of a finished run)."""
+        wall = self.elapsed()
+        self._progress(step, force=True)
+        evals = [m for _, m in self.eval_history]
+        summary = {"status": status, "reason": reason, "final_score": float(np.mean(evals[-5:])) if evals else None,
+                   "budget": self.total, "budget_used": int(step), "early_stopped": self.early_stopped,
+                   "wall_s": round(wall, 3), "evaluations": len(evals), "algo": self.args.algo,
+                   "task": self.task.name, "seed": self.args.seed, **extra}
+        self.evals.close()
+        self.train.close()
+        if self._eval_envs is not None:
+            self._eval_envs.close()
+        if self.bar is not None:
+            self.bar.close()
+        write_json_atomic(self.dir / "summary.json", summary)
+        return summary

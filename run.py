@@ -1,0 +1,114 @@
+#!/usr/bin/env python
+"""The one entry point: train one run, a grid of runs, or write the report.
+
+    python run.py --algo h-dqn --env Pong-RAM                      # one run at the paper's budget
+    python run.py --algo ppo --env CartPole-v1 --total-steps 20000 # a quick one
+    python run.py --help                                           # every algorithm and task
+
+Bad input exits with status 2 and one line that names the argument (hp_hr/cli.py: UsageError).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")   # one thread unless --threads says otherwise
+
+# algorithm name -> (module, the issue that delivers it)
+ALGOS = {
+    "dqn": "algorithms.dqn", "h-dqn": "algorithms.dqn",
+    "a2c": "algorithms.a2c", "h-a2c": "algorithms.a2c",
+    "ppo": "algorithms.ppo", "h-ppo": "algorithms.ppo", "pbrs-ppo": "algorithms.ppo",
+    "rnd-ppo": "algorithms.rnd_ppo",
+    "sac": "algorithms.sac", "h-sac": "algorithms.sac",
+}
+
+
+def usage_exit(message: str) -> "NoReturn":  # noqa: F821
+    print(f"run.py: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def _epilog() -> str:
+    from predicates.registry import all_tasks
+    lines = ["algorithms: " + " ".join(ALGOS), "", "tasks:"]
+    for name, t in all_tasks().items():
+        lines.append(f"  {name:<26} {t.action:<10} budget {t.budget:>9,} steps  algos: {' '.join(t.algos)}"
+                     + (f"  [{t.note}]" if t.note else ""))
+    lines.append("  (any other gymnasium id also runs, with Phi = 0)")
+    return "\n".join(lines)
+
+
+def load_algorithm(name: str):
+    if name not in ALGOS:
+        import difflib
+        close = difflib.get_close_matches(name, list(ALGOS), n=1)
+        usage_exit(f"--algo: unknown algorithm {name!r}" + (f" (did you mean {close[0]!r}?)" if close else "")
+                   + f"; choose one of {', '.join(ALGOS)}")
+    try:
+        return importlib.import_module(ALGOS[name])
+    except ModuleNotFoundError as exc:
+        if exc.name == ALGOS[name]:
+            usage_exit(f"--algo {name}: {ALGOS[name].replace('.', '/')}.py is not written yet")
+        if exc.name and exc.name.split(".")[0] not in ("algorithms", "hp_hr", "predicates", "envs"):
+            usage_exit(f"--algo {name}: the optional dependency {exc.name!r} is missing; pip install -r requirements.txt")
+        raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--algo", default="")
+    pre.add_argument("--threads", type=int, default=1)
+    known, _ = pre.parse_known_args(argv)
+
+    import torch
+    torch.set_num_threads(max(1, known.threads))
+
+    from hp_hr.cli import CommonArgs, UsageError, add_dataclass_args, from_namespace, resolve
+
+    if "," in known.algo or any(a.startswith(("--seeds", "--protocol", "--report")) for a in argv):
+        from hp_hr import grid
+        try:
+            return grid.main(argv)
+        except UsageError as exc:
+            usage_exit(str(exc))
+
+    if not known.algo:
+        parser = argparse.ArgumentParser(
+            prog="run.py", description="HP/HR reference implementation (see README.md).",
+            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_epilog())
+        add_dataclass_args(parser, CommonArgs)
+        if any(a in ("-h", "--help") for a in argv):
+            parser.print_help()
+            return 0
+        usage_exit("--algo is required; choose one of " + ", ".join(ALGOS))
+
+    module = load_algorithm(known.algo)
+    parser = argparse.ArgumentParser(prog="run.py", formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     description=(module.__doc__ or "").strip().splitlines()[0],
+                                     epilog=_epilog())
+    add_dataclass_args(parser, module.Args)
+    ns = parser.parse_args(argv)
+    args = from_namespace(module.Args, ns)
+    if not args.env:
+        usage_exit("--env is required; see --help for the tasks")
+    from predicates.registry import TaskError, get_task
+    try:
+        task = get_task(args.env)
+        args = resolve(args, task)
+        if hasattr(module, "validate"):
+            module.validate(args, task)
+    except (TaskError, UsageError) as exc:
+        usage_exit(str(exc))
+    summary = module.train(args, task)
+    folder = summary.get("run_dir", "")
+    print(f"{args.algo} on {task.name}, seed {args.seed}: final score {summary['final_score']} "
+          f"after {summary['budget_used']} steps ({summary['wall_s']:.1f} s); run folder: {folder}")
+    return 0 if summary.get("status") == "finished" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
