@@ -136,8 +136,12 @@ class HeuristicPrior:
         return logits + beta * hp
 
     def decompose(self, logits: torch.Tensor, h_hat: torch.Tensor, beta: float) -> Decomposition:
-        """Per-component contributions and log Z such that their sum is log pi' - log pi exactly."""
-        contrib = beta * h_hat * self.w_t.to(h_hat.device, h_hat.dtype)
+        """Per-component contributions and log Z such that their sum is log pi' - log pi exactly.
+
+        Computed in float64, so the identity holds to ~1e-12 whatever the learner's precision.
+        """
+        logits, h_hat = logits.double(), h_hat.double()
+        contrib = beta * h_hat * self.w_t.to(h_hat.device, torch.float64)
         logp = torch.log_softmax(logits, dim=-1)
         log_z = torch.logsumexp(logp + contrib.sum(-1), dim=-1)
         log_odds = torch.log_softmax(logits + contrib.sum(-1), dim=-1) - logp

@@ -1,0 +1,59 @@
+"""The run-folder contract of hp_hr/runlog.py that the analysis relies on."""
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from hp_hr.cli import CommonArgs, resolve
+from hp_hr.runlog import EVAL_FIELDS, EarlyStopper, Run, write_json_atomic
+from predicates.registry import get_task
+
+
+def _run(tmp_path, **kw):
+    task = get_task("CartPole-v1")
+    args = resolve(CommonArgs(algo="dqn", env="CartPole-v1", total_steps=100, eval_episodes=2,
+                              out=str(tmp_path), quiet=True, **kw), task)
+    return Run(args, task, metrics=("loss",)), task
+
+
+def test_folder_files_and_columns(tmp_path):
+    run, _ = _run(tmp_path)
+    assert run.dir == tmp_path / "CartPole-v1" / "dqn" / "seed0"
+    assert not (run.dir / "summary.json").exists()
+    run.start()
+    policy = lambda obs: np.zeros(len(obs), dtype=np.int64)   # noqa: E731  (always push left)
+    for step in range(0, 101, 10):
+        run.track(np.ones(2), np.array([step % 30 == 0, False]), np.array([False, step == 50]), step)
+        run.maybe_evaluate(step, policy, beta=0.1)
+        run.log(step, loss=0.5)
+    summary = run.finish(100)
+    cfg = json.loads((run.dir / "config.json").read_text())
+    assert cfg["args"]["algo"] == "dqn" and "torch" in cfg["versions"] and "git_commit" in cfg
+    rows = list(csv.DictReader(open(run.dir / "evals.csv")))
+    assert tuple(rows[0]) == EVAL_FIELDS and len(rows) == 11
+    returns = [float(r["return_mean"]) for r in rows]
+    assert len(set(returns)) == 1 and 5 <= returns[0] <= 15   # the same deterministic episodes each time
+    train = list(csv.DictReader(open(run.dir / "train.csv")))
+    assert {"step", "episode_return", "episode_length", "sps", "loss"} <= set(train[0])
+    assert any(r["episode_return"] for r in train)
+    on_disk = json.loads((run.dir / "summary.json").read_text())
+    assert on_disk["final_score"] == pytest.approx(np.mean(returns[-5:])) == summary["final_score"]
+    assert on_disk["status"] == "finished" and on_disk["budget_used"] == 100
+
+
+def test_early_stopper_fires_after_patience_without_improvement():
+    stop = EarlyStopper(patience=30, smooth=1)
+    assert not stop.update(0, 1.0)
+    assert not stop.update(10, 2.0)
+    assert not stop.update(30, 1.5)
+    assert stop.update(40, 1.0)
+
+
+def test_atomic_json_leaves_no_partial_file(tmp_path):
+    path = tmp_path / "summary.json"
+    with pytest.raises(TypeError):
+        write_json_atomic(path, {"x": object.__new__(type("Unserialisable", (), {"__str__": None}))})
+    assert not path.exists() and list(tmp_path.iterdir()) == []
+    write_json_atomic(path, {"a": 1})
+    assert json.loads(path.read_text()) == {"a": 1}
