@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     torch.set_num_threads(max(1, known.threads))
 
-    from hp_hr.cli import CommonArgs, UsageError, add_dataclass_args, from_namespace, resolve
+    from hp_hr.cli import CommonArgs, UsageError, add_dataclass_args, from_namespace, resolve, resolve_task
 
     if "," in known.algo or any(a.startswith(("--seeds", "--protocol", "--report")) for a in argv):
         from hp_hr import grid
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         usage_exit("--env is required; see --help for the tasks")
     from predicates.registry import TaskError, get_task
     try:
-        task = get_task(args.env)
+        task = resolve_task(args, get_task(args.env))
         args = resolve(args, task)
         if hasattr(module, "validate"):
             module.validate(args, task)

@@ -45,6 +45,7 @@ class CommonArgs:
     weights: str = arg("0.25,0.25,0.25,0.25", "prior weights w for sama,dana,bheda,danda (on the simplex)")
     drop: str = arg("", "drop these prior components (comma-separated), renormalising the rest (Sec. IV-G)")
     alpha: str = arg("", "predicate weights alpha (comma-separated, on the simplex; default uniform 1/J)")
+    predicates: str = arg("", "your own predicate set instead of the task's: FILE.py:CLASS or MODULE:CLASS (Sec. VIII-B)")
     eta: float = arg(1.0, "sama: weight of the safety-violation indicator (paper gives no value)")
     kappa: float = arg(0.5, "danda: weight of the TD-error variance (paper gives no value)")
     beta_anneal: float = arg(0.35, "fraction of the budget over which beta is annealed to 0 (Sec. III-C)")
@@ -70,8 +71,26 @@ def _parse_floats(text: str, name: str) -> list[float]:
         raise UsageError(f"{name}: expected comma-separated numbers, got {text!r}") from None
 
 
+def resolve_task(args: CommonArgs, task):
+    """The task with the user's own predicate set swapped in, when ``--predicates`` names one."""
+    if not args.predicates:
+        return task
+    import dataclasses as dc
+
+    from hp_hr.potential import load_predicates
+    try:
+        cls = load_predicates(args.predicates)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return dc.replace(task, predicates=cls, default_alpha=None,
+                      note=(task.note + "; " if task.note else "") + f"predicates from {args.predicates}")
+
+
 def resolve(args: CommonArgs, task) -> CommonArgs:
-    """Fill task-dependent defaults and validate; raise ``UsageError`` with one clear line."""
+    """Fill task-dependent defaults and validate; raise ``UsageError`` with one clear line.
+
+    Call ``resolve_task`` first when the user may have given ``--predicates``.
+    """
     if args.algo not in task.algos:
         kind = task.action
         need = {"sac": "continuous", "h-sac": "continuous", "dqn": "discrete", "h-dqn": "discrete"}.get(args.algo)

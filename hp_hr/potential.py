@@ -93,6 +93,8 @@ class PredicateWrapper(gym.Wrapper):
     def _annotate(self, obs: Any, info: dict, action: Any = None, stepped: bool = False) -> dict:
         info = dict(info)
         psi = np.asarray(self.predicates.psi(self.env, obs, info), dtype=np.float64)
+        if psi.shape != (len(self.alpha),) or not np.all((psi >= 0.0) & (psi <= 1.0)):
+            self._bad_psi(psi)
         info["psi"] = psi
         info["phi"] = float(psi @ self.alpha) if psi.size else 0.0
         info["violation"] = bool(self.predicates.violation(self.env, obs, info, action)) if stepped else False
@@ -104,6 +106,15 @@ class PredicateWrapper(gym.Wrapper):
                     np.zeros(len(la["reward"]))
                 info["la_violation"] = np.asarray(la["violation"], dtype=bool)
         return info
+
+    def _bad_psi(self, psi: np.ndarray) -> None:
+        names = self.predicates.names
+        if psi.shape != (len(names),):
+            raise ValueError(f"predicates {type(self.predicates).__name__}: psi returned shape {psi.shape},"
+                             f" expected ({len(names)},) for {names}")
+        bad = [f"{n}={v!r}" for n, v in zip(names, psi.tolist()) if not 0.0 <= v <= 1.0]
+        raise ValueError(f"predicates {type(self.predicates).__name__}: every psi_j must lie in [0, 1]"
+                         f" (Sec. III-B); got {', '.join(bad)}")
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -182,3 +193,36 @@ def phi_increments(psi_s: np.ndarray, psi_next: np.ndarray, alpha: np.ndarray, g
     term = np.asarray(terminated, dtype=bool)
     psi_next = np.where(term[..., None] if term.ndim else term, 0.0, psi_next)
     return lam * np.asarray(alpha) * (gamma * psi_next - psi_s)
+
+
+def load_predicates(spec: str) -> type[PredicateSet]:
+    """A user's own predicate set (Sec. VIII-B: other heuristic corpora swap in), from
+    ``path/to/file.py:ClassName`` or ``package.module:ClassName``.
+
+    The class must subclass ``PredicateSet``; a clear ``ValueError`` names what is wrong otherwise.
+    """
+    import importlib
+    import importlib.util
+    from pathlib import Path
+
+    if ":" not in spec:
+        raise ValueError(f"--predicates: expected FILE.py:CLASS or MODULE:CLASS, got {spec!r}")
+    where, name = spec.rsplit(":", 1)
+    if where.endswith(".py"):
+        path = Path(where)
+        if not path.is_file():
+            raise ValueError(f"--predicates: no such file {where!r}")
+        mspec = importlib.util.spec_from_file_location(f"user_predicates_{path.stem}", path)
+        module = importlib.util.module_from_spec(mspec)
+        mspec.loader.exec_module(module)
+    else:
+        try:
+            module = importlib.import_module(where)
+        except ModuleNotFoundError as exc:
+            raise ValueError(f"--predicates: cannot import module {where!r} ({exc})") from None
+    cls = getattr(module, name, None)
+    if not (isinstance(cls, type) and issubclass(cls, PredicateSet)):
+        raise ValueError(f"--predicates: {name!r} in {where!r} is not a PredicateSet subclass")
+    if not cls.names:
+        raise ValueError(f"--predicates: {name} defines no predicate names (set the class attribute 'names')")
+    return cls

@@ -90,3 +90,17 @@ def test_generic_gymnasium_id_runs_with_zero_potential():
     _, info = env.reset(seed=0)
     assert info["phi"] == 0.0
     json.dumps(task.note)
+
+
+def test_own_predicates_from_a_file_swap_in():
+    from hp_hr.cli import resolve_task
+    task = resolve_task(CommonArgs(algo="h-ppo", env="CartPole-v1", predicates="examples/my_predicates.py:CalmPole"),
+                        get_task("CartPole-v1"))
+    assert task.predicate_names == ("calm", "upright")
+    env = task.make_env(alpha=(0.25, 0.75))
+    _, info = env.reset(seed=0)
+    assert 0.0 <= info["phi"] <= 1.0 and info["psi"].shape == (2,)
+    for bad, msg in (("examples/my_predicates.py", "FILE.py:CLASS"), ("nofile.py:X", "no such file"),
+                     ("examples/my_predicates.py:np", "not a PredicateSet")):
+        with pytest.raises(UsageError, match=msg):
+            resolve_task(CommonArgs(predicates=bad), get_task("CartPole-v1"))

@@ -136,3 +136,16 @@ def test_wrapper_reports_phi_and_survives_vector_autoreset():
         _, _, te, tr, info = envs.step(np.array([0, 1]))
     assert tr.all() and "final_info" in info
     np.testing.assert_allclose(next_potential(info, te, tr), [0.5, 0.5])
+
+
+class _OutOfRange(PredicateSet):
+    names = ("fine", "broken")
+
+    def psi(self, env, obs, info):
+        return np.array([0.5, 1.5])
+
+
+def test_predicate_outside_unit_interval_is_named():
+    env = PredicateWrapper(gym.make("CartPole-v1"), _OutOfRange())
+    with pytest.raises(ValueError, match=r"broken=1\.5"):
+        env.reset(seed=0)
