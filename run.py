@@ -57,6 +57,25 @@ def load_algorithm(name: str):
         raise
 
 
+def explain_main(argv: list[str]) -> int:
+    """``run.py --explain RUN_DIR [--step N | --last K]``: the audit trail in words (Sec. III-D)."""
+    from hp_hr.audit import explain
+    parser = argparse.ArgumentParser(prog="run.py --explain")
+    parser.add_argument("--explain", required=True, metavar="RUN_DIR", help="a run folder with audit.jsonl")
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--step", type=int, help="the records nearest this training step")
+    group.add_argument("--last", type=int, default=None, help="the last K records (default 10)")
+    ns = parser.parse_args(argv)
+    if ns.last is not None and ns.last <= 0:
+        usage_exit(f"--last: must be a positive number of records, got {ns.last}")
+    try:
+        lines = explain(ns.explain, step=ns.step, last=ns.last)
+    except FileNotFoundError as exc:
+        usage_exit(str(exc))
+    print("\n".join(lines))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     pre = argparse.ArgumentParser(add_help=False)
@@ -68,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(max(1, known.threads))
 
     from hp_hr.cli import CommonArgs, UsageError, add_dataclass_args, from_namespace, resolve, resolve_task
+
+    if any(a.startswith("--explain") for a in argv):
+        return explain_main(argv)
 
     if "," in known.algo or any(a.startswith(("--seeds", "--protocol", "--report")) for a in argv):
         from hp_hr import grid

@@ -58,6 +58,8 @@ class CommonArgs:
     device: str = arg("cpu", "torch device: cpu or cuda")
     threads: int = arg(1, "torch CPU threads (one is the steady choice on small machines)")
     quiet: bool = arg(False, "hide the progress bar")
+    audit: bool = arg(True, "record the bounded audit trail audit.jsonl (Sec. III-D); --no-audit turns it off")
+    audit_records: int = arg(2000, "at most this many decision (and reward) records in audit.jsonl")
 
     # filled in by ``resolve``
     weights_v: tuple = arg((), "resolved prior weights", cli=False)
@@ -125,6 +127,8 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
         raise UsageError(f"--eval-episodes: must be positive, got {args.eval_episodes}")
     if not 0 <= args.beta_anneal <= 1:
         raise UsageError(f"--beta-anneal: expected a fraction in [0, 1], got {args.beta_anneal}")
+    if args.audit_records < 1:
+        raise UsageError(f"--audit-records: must be >= 1, got {args.audit_records}")
     if args.threads < 1:
         raise UsageError(f"--threads: must be >= 1, got {args.threads}")
     try:

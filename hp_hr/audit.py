@@ -1,0 +1,157 @@
+"""The audit trail (Sec. III-D, Fig. 1, Sec. VIII-A): why each sampled decision was made and why each
+shaped reward was paid, recorded during training and explained afterwards.
+
+Training writes ``audit.jsonl`` in the run folder, one JSON object a line:
+
+* a ``header`` with the component names, action names, predicate names, alpha, gamma and lambda;
+* ``decision`` records: step, sub-env, a state id (the SimHash code of the observation), the chosen
+  action, its base probability pi(a|s) and biased probability pi'(a|s), each component's
+  contribution beta_t * w_k * h_hat_k(s, a), and log Z_s; by Sec. III-D
+  ``log pi'(a|s) - log pi(a|s) = sum_k contribution_k - log Z_s`` exactly;
+* ``reward`` records: the training reward r, the shaped r', and the per-predicate increments
+  ``lambda * alpha_j * (gamma * psi_j(s') - psi_j(s))`` whose sum is r' - r.
+
+The log is bounded: one record of each kind every ``every = ceil(total_steps / max_records)``
+steps (sub-env 0 only), so it never holds more than ``max_records`` of each.  Recording draws no
+random numbers.  ``python run.py --explain RUN_DIR [--step N | --last K]`` prints it readably.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from hp_hr.potential import phi_increments
+from hp_hr.prior import COMPONENTS, HeuristicPrior
+
+AUDIT_FILE = "audit.jsonl"
+
+
+class AuditLog:
+    """Bounded, append-only decision and reward log of one run (see module doc)."""
+
+    def __init__(self, run_dir: Path, total_steps: int, prior: HeuristicPrior | None,
+                 action_names: Sequence[str] = (), predicate_names: Sequence[str] = (),
+                 alpha: Sequence[float] = (), gamma: float = 0.99, lam: float = 0.0,
+                 max_records: int = 2000, enabled: bool = True):
+        self.enabled = enabled
+        self.prior = prior
+        self.every = max(1, math.ceil(total_steps / max(1, max_records)))
+        self.alpha = np.asarray(alpha, dtype=np.float64)
+        self.gamma, self.lam = gamma, lam
+        self._next_decision = 0
+        self._next_reward = 0
+        self.fh = None
+        if enabled:
+            self.fh = open(Path(run_dir) / AUDIT_FILE, "w")
+            self._write({"kind": "header", "components": list(COMPONENTS),
+                         "weights": prior.w.tolist() if prior is not None else None,
+                         "action_names": list(action_names), "predicates": list(predicate_names),
+                         "alpha": self.alpha.tolist(), "gamma": gamma, "lam": lam, "every": self.every})
+
+    def _write(self, rec: dict) -> None:
+        self.fh.write(json.dumps(rec) + "\n")
+        self.fh.flush()
+
+    def decision_due(self, step: int) -> bool:
+        return self.enabled and self.prior is not None and step >= self._next_decision
+
+    def reward_due(self, step: int) -> bool:
+        return self.enabled and self.lam != 0.0 and self.alpha.size > 0 and step >= self._next_reward
+
+    def decision(self, step: int, state_id: int, action: int, logits: torch.Tensor, h_hat: torch.Tensor,
+                 beta: float) -> None:
+        """Record one decision of sub-env 0: ``logits [A]`` of pi_theta, ``h_hat [A, 4]``."""
+        d = self.prior.decompose(logits[None], h_hat[None], beta)
+        logp = torch.log_softmax(logits.double(), -1)
+        a = int(action)
+        contrib = d.contrib[0, a].tolist()
+        self._write({"kind": "decision", "step": int(step), "state": format(int(state_id), "x"),
+                     "action": a, "beta": float(beta), "p_base": float(logp[a].exp()),
+                     "p_prior": float((logp[a] + d.log_odds[0, a]).exp()),
+                     "log_odds": float(d.log_odds[0, a]), "log_z": float(d.log_z[0]),
+                     "components": dict(zip(COMPONENTS, contrib))})
+        self._next_decision = step + self.every
+
+    def reward(self, step: int, reward: float, shaped: float, psi_s: np.ndarray, psi_next: np.ndarray,
+               terminated: bool, names: Sequence[str]) -> None:
+        """Record one shaped reward of sub-env 0 with its per-predicate increments."""
+        inc = phi_increments(psi_s, psi_next, self.alpha, self.gamma, self.lam, terminated)
+        self._write({"kind": "reward", "step": int(step), "reward": float(reward), "shaped": float(shaped),
+                     "terminated": bool(terminated), "increments": dict(zip(names, inc.tolist()))})
+        self._next_reward = step + self.every
+
+    def close(self) -> None:
+        if self.fh is not None:
+            self.fh.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Reading and explaining
+# --------------------------------------------------------------------------------------------
+
+def read_audit(run_dir: str | Path) -> tuple[dict, list[dict]]:
+    """(header, records) of a run's audit log; a line being written (incomplete) is skipped."""
+    path = Path(run_dir) / AUDIT_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"--explain: {path} does not exist (was the run made with --no-audit, "
+                                "or by an algorithm without a prior and without shaping?)")
+    header, records = {}, []
+    with open(path) as fh:
+        for line in fh:
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if rec.get("kind") == "header":
+                header = rec
+            else:
+                records.append(rec)
+    return header, records
+
+
+def _signed(items: dict, digits: int = 3) -> tuple[str, str]:
+    pos = sorted(((k, v) for k, v in items.items() if v > 0), key=lambda kv: -kv[1])
+    neg = sorted(((k, v) for k, v in items.items() if v < 0), key=lambda kv: kv[1])
+    fmt = lambda kvs: ", ".join(f"{k} {v:+.{digits}f}" for k, v in kvs) or "none"  # noqa: E731
+    return fmt(pos), fmt(neg)
+
+
+def explain_record(rec: dict, header: dict) -> str:
+    """One readable line for a decision or reward record."""
+    if rec["kind"] == "decision":
+        names = header.get("action_names") or []
+        a = rec["action"]
+        aname = f"{a} ({names[a]})" if a < len(names) else str(a)
+        ratio = rec["p_prior"] / rec["p_base"] if rec["p_base"] > 0 else float("inf")
+        pro, con = _signed(rec["components"])
+        return (f"step {rec['step']:>9}  state {rec['state']}: chose action {aname}; "
+                f"prior made it x{ratio:.2f} as likely (p {rec['p_base']:.3f} -> {rec['p_prior']:.3f}, "
+                f"beta {rec['beta']:.3f}); for: {pro}; against: {con}; log Z {rec['log_z']:+.3f}")
+    pro, con = _signed(rec["increments"], 4)
+    terminal = " (terminal: Phi(s') = 0)" if rec.get("terminated") else ""
+    return (f"step {rec['step']:>9}  reward {rec['reward']:+.3f} -> shaped {rec['shaped']:+.4f}{terminal};"
+            f" paid by: {pro}; charged by: {con}")
+
+
+def explain(run_dir: str | Path, step: int | None = None, last: int | None = None) -> list[str]:
+    """Lines for ``--explain``: the records at the step closest to ``step``, or the last ``last``
+    records (default 10)."""
+    header, records = read_audit(run_dir)
+    if not records:
+        return ["(the audit log holds no records yet)"]
+    if step is not None:
+        nearest = min(records, key=lambda r: abs(r["step"] - step))["step"]
+        chosen = [r for r in records if r["step"] == nearest]
+    else:
+        chosen = records[-(last or 10):]
+    return [explain_record(r, header) for r in chosen]
+
+
+def check_record(rec: dict, tol: float = 1e-6) -> bool:
+    """True when a decision record's components minus log Z equal its log-odds change (Sec. III-D)."""
+    return abs(sum(rec["components"].values()) - rec["log_z"] - rec["log_odds"]) <= tol

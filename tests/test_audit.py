@@ -1,0 +1,54 @@
+"""The audit trail of Sec. III-D: bounded, exact, and readable."""
+import json
+
+import numpy as np
+import torch
+
+import run
+from hp_hr.audit import AUDIT_FILE, AuditLog, check_record, explain, read_audit
+from hp_hr.prior import HeuristicPrior
+
+
+def _fill(tmp_path, total=10_000, max_records=50):
+    prior = HeuristicPrior((0.4, 0.3, 0.2, 0.1))
+    log = AuditLog(tmp_path, total, prior, action_names=["left", "right", "stay"], predicate_names=["p", "q"],
+                   alpha=[0.5, 0.5], gamma=0.99, lam=0.5, max_records=max_records)
+    g = torch.Generator().manual_seed(0)
+    for step in range(total):
+        if log.decision_due(step):
+            _, h_hat = prior(torch.randn(1, 3, 4, generator=g) * 3)
+            log.decision(step, state_id=step * 7919, action=step % 3, logits=torch.randn(3, generator=g),
+                         h_hat=h_hat[0], beta=0.6)
+        if log.reward_due(step):
+            psi_s, psi_n = np.array([0.2, 0.4]), np.array([0.6, 0.3])
+            shaped = 1.0 + 0.5 * (0.99 * psi_n.mean() - psi_s.mean())
+            log.reward(step, 1.0, shaped, psi_s, psi_n, terminated=False, names=["p", "q"])
+    log.close()
+    return read_audit(tmp_path)
+
+
+def test_records_are_exact_and_bounded(tmp_path):
+    header, records = _fill(tmp_path)
+    decisions = [r for r in records if r["kind"] == "decision"]
+    rewards = [r for r in records if r["kind"] == "reward"]
+    assert header["components"] == ["sama", "dana", "bheda", "danda"]
+    assert len(decisions) == 50 and len(rewards) == 50
+    assert all(check_record(r) for r in decisions)
+    for r in decisions:
+        assert abs(np.log(r["p_prior"] / r["p_base"]) - r["log_odds"]) < 1e-9
+    for r in rewards:
+        assert abs(sum(r["increments"].values()) - (r["shaped"] - r["reward"])) < 1e-12
+
+
+def test_explain_reads_a_partial_file_and_prints_named_components(tmp_path, capsys):
+    _fill(tmp_path, total=1000, max_records=10)
+    with open(tmp_path / AUDIT_FILE, "a") as fh:
+        fh.write('{"kind": "decision", "st')          # a line still being written
+    lines = explain(tmp_path, last=4)
+    assert len(lines) == 4
+    assert any("for:" in ln and "against:" in ln for ln in lines)
+    assert any("paid by:" in ln for ln in lines)
+    assert run.main(["--explain", str(tmp_path), "--step", "500"]) == 0
+    out = capsys.readouterr().out
+    assert "step       500" in out and "action 2 (stay)" in out
+    json.loads((tmp_path / AUDIT_FILE).read_text().splitlines()[0])
