@@ -58,6 +58,9 @@ class CommonArgs:
     device: str = arg("cpu", "torch device: cpu or cuda")
     threads: int = arg(1, "torch CPU threads (one is the steady choice on small machines)")
     quiet: bool = arg(False, "hide the progress bar")
+    checkpoint_every: int = arg(100_000, "write checkpoint.pt every N agent steps (and on SIGTERM/SIGINT); 0: never")
+    resume: bool = arg(False, "insist on continuing from the run folder's checkpoint (the default when one exists)")
+    fresh: bool = arg(False, "ignore any checkpoint in the run folder and start over")
     audit: bool = arg(True, "record the bounded audit trail audit.jsonl (Sec. III-D); --no-audit turns it off")
     audit_records: int = arg(2000, "at most this many decision (and reward) records in audit.jsonl")
 
@@ -127,6 +130,10 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
         raise UsageError(f"--eval-episodes: must be positive, got {args.eval_episodes}")
     if not 0 <= args.beta_anneal <= 1:
         raise UsageError(f"--beta-anneal: expected a fraction in [0, 1], got {args.beta_anneal}")
+    if args.checkpoint_every < 0:
+        raise UsageError(f"--checkpoint-every: must be >= 0 (0 turns checkpoints off), got {args.checkpoint_every}")
+    if args.resume and args.fresh:
+        raise UsageError("--resume and --fresh: choose one (continue the checkpoint, or start over)")
     if args.audit_records < 1:
         raise UsageError(f"--audit-records: must be >= 1, got {args.audit_records}")
     if args.threads < 1:

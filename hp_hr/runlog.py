@@ -84,6 +84,7 @@ class CsvLog:
 
     def __init__(self, path: Path, fields: Sequence[str]):
         self.fields = tuple(fields)
+        self.path = Path(path)
         new = not path.exists() or path.stat().st_size == 0
         self.fh = open(path, "a", newline="")
         if new:
@@ -97,6 +98,20 @@ class CsvLog:
 
     def row(self, **values) -> None:
         self._write([_fmt(values.get(f, "")) for f in self.fields])
+
+    def truncate_after(self, step: int) -> None:
+        """Drop rows whose step exceeds ``step`` (rows written after the last checkpoint)."""
+        self.fh.close()
+        with open(self.path, newline="") as fh:
+            rows = list(csv.reader(fh))
+        keep = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= step]
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerows(keep)
+        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix="." + self.path.name, suffix=".tmp")
+        with os.fdopen(fd, "w", newline="") as out:
+            out.write(buf.getvalue())
+        os.replace(tmp, self.path)
+        self.fh = open(self.path, "a", newline="")
 
     def close(self) -> None:
         self.fh.close()
@@ -141,8 +156,19 @@ class Run:
         self.total = int(args.total_steps)
         self.dir = run_dir(args.out, task.name, args.algo, args.seed, getattr(args, "tag", ""))
         self.dir.mkdir(parents=True, exist_ok=True)
-        for name in ("evals.csv", "train.csv", "summary.json"):
-            (self.dir / name).unlink(missing_ok=True)
+        from hp_hr.checkpoint import CHECKPOINT_FILE
+        fresh = getattr(args, "fresh", False)
+        if (self.dir / "summary.json").exists():
+            print(f"note: {self.dir} held a finished run; starting it over", file=sys.stderr)
+            fresh = True
+        # a checkpoint without summary.json is an interrupted run: continue it unless --fresh
+        self.resuming = (self.dir / CHECKPOINT_FILE).exists() and not fresh
+        if getattr(args, "resume", False) and not self.resuming:
+            from hp_hr.cli import UsageError
+            raise UsageError(f"--resume: {self.dir} has no checkpoint to resume from")
+        if not self.resuming:
+            for name in ("evals.csv", "train.csv", "summary.json", "audit.jsonl", CHECKPOINT_FILE):
+                (self.dir / name).unlink(missing_ok=True)
         config = {"args": dataclasses.asdict(args) if dataclasses.is_dataclass(args) else vars(args),
                   "task": {"name": task.name, "gym_id": task.gym_id, "domain": task.domain,
                            "network": task.network, "note": task.note,
@@ -164,6 +190,7 @@ class Run:
         self._ep_ret: np.ndarray | None = None
         self._ep_len: np.ndarray | None = None
         self.t0 = None
+        self._elapsed_before = 0.0      # wall-clock of earlier segments of a resumed run
         self._last_step, self._last_time = 0, None
         self.sps = 0.0
         self.bar = None
@@ -178,7 +205,28 @@ class Run:
         self.t0 = self._last_time = time.perf_counter()
 
     def elapsed(self) -> float:
-        return time.perf_counter() - self.t0 if self.t0 is not None else 0.0
+        return self._elapsed_before + (time.perf_counter() - self.t0 if self.t0 is not None else 0.0)
+
+    # ---- checkpoint support ----------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """What a checkpoint needs to continue the logs exactly where they stopped."""
+        return {"next_eval": self.next_eval, "eval_history": list(self.eval_history),
+                "stopper": None if self.stopper is None else vars(self.stopper).copy(),
+                "ep_ret": self._ep_ret, "ep_len": self._ep_len, "elapsed": self.elapsed()}
+
+    def load_state_dict(self, state: dict, step: int) -> None:
+        """Continue a run from a checkpoint taken at ``step``: the CSVs keep only rows up to it."""
+        self.next_eval = state["next_eval"]
+        self.eval_history = [tuple(x) for x in state["eval_history"]]
+        if self.stopper is not None and state["stopper"] is not None:
+            vars(self.stopper).update(state["stopper"])
+        self._ep_ret, self._ep_len = state["ep_ret"], state["ep_len"]
+        self._elapsed_before = state["elapsed"]
+        for log in (self.evals, self.train):
+            log.truncate_after(step)
+        self._last_step = step
+        if self.bar is not None:
+            self.bar.update(step - self.bar.n)
 
     def track(self, rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, step: int) -> None:
         """Accumulate the training reward per sub-env (before shaping; clipped on Atari) and log
