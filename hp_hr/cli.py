@@ -53,6 +53,7 @@ class CommonArgs:
     eval_episodes: typing.Optional[int] = arg(None, "deterministic episodes per evaluation (default: the task's)")
     early_stop: bool = arg(True, "stop when the smoothed eval return has not improved for --patience-frac of the budget (Sec. V-C)")
     patience_frac: float = arg(0.1, "early-stopping patience as a fraction of the budget")
+    early_stop_after: float = arg(0.5, "early stopping is checked only after this fraction of the budget")
     out: str = arg("runs", "root folder of run folders: <out>/<task>/<algo>/seed<k>/")
     tag: str = arg("", "suffix of the algorithm folder (<algo>+<tag>), for ablations")
     device: str = arg("cpu", "torch device: cpu or cuda")
@@ -128,6 +129,9 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
         args.eval_episodes = task.eval_episodes
     if args.eval_episodes <= 0:
         raise UsageError(f"--eval-episodes: must be positive, got {args.eval_episodes}")
+    if not 0 < args.patience_frac <= 1 or not 0 <= args.early_stop_after <= 1:
+        raise UsageError(f"--patience-frac/--early-stop-after: expected fractions in (0, 1] and [0, 1], got "
+                         f"{args.patience_frac} and {args.early_stop_after}")
     if not 0 <= args.beta_anneal <= 1:
         raise UsageError(f"--beta-anneal: expected a fraction in [0, 1], got {args.beta_anneal}")
     if args.checkpoint_every < 0:

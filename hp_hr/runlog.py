@@ -10,7 +10,9 @@ is not learning logic (DESIGN.md §1).  The folder layout is a contract the anal
 Evaluation (Sec. V-C): deterministic actions, native rewards, no prior, on envs of their own with
 their own seeds (``seed + 10_000 + k`` for episode k, the same episodes at every evaluation).
 Early stopping (Sec. V-C): stop when the smoothed evaluation return has not improved for
-``patience_frac`` (10%) of the budget.
+``patience_frac`` (10%) of the budget -- checked only once ``early_stop_after`` (half) of the budget
+has been spent, so that a flat start (a random policy scores the same at every early evaluation)
+does not end a run before it has learned anything.
 """
 from __future__ import annotations
 
@@ -276,7 +278,8 @@ class Run:
         self.eval_history.append((step, mean))
         if self.bar is not None:
             self.bar.set_postfix(sps=f"{self.sps:.0f}", eval=f"{mean:.2f}", beta=f"{beta:.3f}", refresh=False)
-        if self.stopper is not None and self.stopper.update(step, mean) and step < self.total:
+        if (self.stopper is not None and self.stopper.update(step, mean) and step < self.total
+                and step >= self.args.early_stop_after * self.total):
             self.should_stop = self.early_stopped = True
         return True
 
