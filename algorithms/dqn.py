@@ -1,0 +1,377 @@
+"""DQN and H-DQN (DQN with the heuristic prior HP and the shaped reward HR), following Alg. 1.
+
+    python run.py --algo h-dqn --env Pong-RAM                     # beta0 = 0.6, lambda = 0.5
+    python run.py --algo dqn   --env Pong-RAM                     # the same file, beta0 = lambda = 0
+
+The pseudocode this file follows (paper Alg. 1; "l.N" in the comments below counts its lines from
+the ``for episode`` line = l.1):
+
+    l.1   for episode = 1..E:
+    l.2     s <- env.reset()
+    l.3     while not terminal:
+    l.4       # heuristic-biased selection
+    l.5       if rand() < eps: sample a ~ exp{Q(s,.)/tau + beta_t HP(s,.)}
+    l.6       else:            a <- argmax_a [Q(s,a) + beta_t HP(s,a)]
+    l.7       s', r, done <- env.step(a)
+    l.8       r' <- r + lambda (gamma Phi(s') - Phi(s))              # potential-based shaping
+    l.9       store (s, a, r', s', done) in D;  s <- s'
+    l.10      # TD update
+    l.11      sample B from D;  y <- r' + gamma (1 - done) max_a' Qbar(s', a')
+    l.12      theta <- theta - alpha grad (Q(s,a) - y)^2
+    l.13      periodically: Qbar <- Q
+
+``dqn`` is this file with beta0 = 0 and lambda = 0: its exploratory branch (l.5) is then a
+Boltzmann draw from softmax(Q/tau), not a uniform random action, and the shaping term vanishes.
+The hooks are never constructed when beta0 = 0, so ``h-dqn --beta0 0 --lam 0`` draws the same random
+numbers and writes the same evals.csv as ``dqn`` (tests/test_dqn.py).
+
+Readings of the places where Alg. 1 is loose (README, "Deviations and readings"):
+
+* ``done`` in l.9/l.11 is gymnasium's ``terminated``; at a time limit (``truncated``) the target
+  bootstraps from the *real* final observation (DESIGN.md §2).
+* l.12: Huber loss (smooth L1, delta 1) and gradient-norm clip 10 (Sec. IV-D), Adam with L2 weight
+  decay 1e-5 (torch's coupled ``weight_decay``).
+* Not in Alg. 1: warm-start (no update before 5e3 steps), one update every 4 agent steps (the paper
+  gives no train frequency; 4 is Mnih et al. 2015's value), the target copy every 10,000 agent steps,
+  evaluation (greedy Q, no prior, native reward, on its own seeded envs).
+* HP's inputs (DESIGN.md §3): danda's advantage is A_hat(s,a) = Q(s,a) - mean_a' Q(s,a') (the
+  dueling-style centring: a per-state constant moves neither the softmax nor the argmax, and the
+  mean keeps A_hat centred where the z-score's clip works best); sama, dana and bheda's count read
+  the hashed memory, which each TD update feeds with the TD errors of its replay batch
+  delta = y - Q(s,a); bheda's next-state spread is next_qvar = Var_a' Qbar(s', a') of that batch
+  (0 at termination, where every Q(s', .) is 0); where the task has a lookahead (Sokoban,
+  MiniGrid) it replaces the memory's violation rate and progress estimate.  N(s,a) therefore counts
+  replayed updates of (s, a), which is proportional to visits in expectation.
+* epsilon: 1.0 -> 0.05 over 1e6 agent steps; tau: 1.0 -> 0.5 over the whole budget (the paper gives
+  the end points only).
+
+Replay memory (the paper's 5e5 transitions): observations are stored once, in their own dtype
+(uint8 for Atari RAM and images), in one array per env stream; the successor of row i is row i+1
+of the same stream, so no next-observation array is kept.  Where an episode ended the successor row
+holds the next episode's first observation: a terminated transition never reads it (1 - done = 0),
+and a truncated one reads its real final observation from a small side table that only holds the
+truncated transitions still in the buffer.  On Pong-RAM that is about 70 MB for 5e5 transitions
+(bench/dqn_replay_memory.py prints the measured peak).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from gymnasium import spaces
+
+from hp_hr.cli import CommonArgs, UsageError, arg
+from hp_hr.envs import make_vector_env, real_next_obs
+from hp_hr.hooks import PriorHook
+from hp_hr.networks import encoder, layer_init
+from hp_hr.potential import final_info_field, next_potential, shaped_reward, vector_phi
+from hp_hr.prior import kl_biased_vs_base
+from hp_hr.runlog import Run
+from hp_hr.schedules import beta_schedule, epsilon_schedule, tau_schedule
+from hp_hr.seeding import seed_everything
+from hp_hr.task import Task
+
+
+# =============================================================================================
+# Arguments (Sec. IV-D, "DQN / H-DQN")
+# =============================================================================================
+
+@dataclass
+class Args(CommonArgs):
+    learning_rate: float = arg(2.5e-4, "Adam learning rate (Sec. IV-D)")
+    adam_beta1: float = arg(0.9, "Adam beta_1 (Sec. IV-D)")
+    adam_beta2: float = arg(0.999, "Adam beta_2 (Sec. IV-D)")
+    weight_decay: float = arg(1e-5, "Adam L2 weight decay (Sec. IV-D)")
+    buffer_size: int = arg(500_000, "replay capacity in transitions (Sec. IV-D)")
+    batch_size: int = arg(32, "replay batch size (Sec. IV-D)")
+    learning_starts: int = arg(5_000, "warm-start: agent steps before the first update (Sec. IV-D)")
+    gamma: float = arg(0.99, "discount, also used in the shaping term (Sec. IV-D)")
+    target_update: int = arg(10_000, "agent steps between copies Qbar <- Q (Sec. IV-D)")
+    train_freq: int = arg(4, "agent steps per gradient update (not in the paper; Mnih et al. 2015)")
+    start_e: float = arg(1.0, "epsilon at step 0 (Sec. IV-D)")
+    end_e: float = arg(0.05, "final epsilon (Sec. IV-D)")
+    epsilon_steps: int = arg(1_000_000, "agent steps over which epsilon moves to --end-e (Sec. IV-D)")
+    tau_start: float = arg(1.0, "Boltzmann temperature of the exploratory branch at step 0 (Sec. IV-D)")
+    tau_end: float = arg(0.5, "Boltzmann temperature at the end of the budget (Sec. IV-D)")
+    max_grad_norm: float = arg(10.0, "gradient-norm clip (Sec. IV-D)")
+    num_envs: int = arg(1, "parallel envs (agent steps = vector steps x num_envs)")
+    log_every: int = arg(1_000, "agent steps between rows of training metrics in train.csv")
+
+
+# =============================================================================================
+# Network: the shared backbone of Sec. IV-D with a linear Q head
+# =============================================================================================
+
+class QNetwork(nn.Module):
+    def __init__(self, obs_space: spaces.Box, n_actions: int, kind: str):
+        super().__init__()
+        self.body = encoder(obs_space, kind)                     # MLP [256, 256] or the paper CNN
+        self.head = layer_init(nn.Linear(self.body.out_dim, n_actions), std=1.0)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.head(self.body(obs))                         # Q(s, .)  [B, A]
+
+
+# =============================================================================================
+# Replay memory D: compact, with terminated flags and real final observations at time limits
+# =============================================================================================
+
+class Batch(NamedTuple):
+    obs: np.ndarray          # s                                [B, *obs]
+    actions: np.ndarray      # a                                [B]
+    rewards: np.ndarray      # r' (shaped)                      [B]
+    next_obs: np.ndarray     # real s' (final obs at truncation) [B, *obs]
+    terminated: np.ndarray   # 1 where s' is absorbing          [B]
+    extras: dict             # raw reward, Phi(s), Phi(s'), violation (only when the HP hook is on)
+
+
+class ReplayBuffer:
+    """Ring buffer of ``rows`` x ``num_envs`` transitions (see the module docstring for the layout).
+
+    ``extras`` names per-transition float fields kept only for the HP hook's memory updates.
+    """
+
+    def __init__(self, capacity: int, num_envs: int, obs_space: spaces.Box, extras: tuple[str, ...] = ()):
+        self.rows = max(2, math.ceil(capacity / num_envs))
+        self.n = num_envs
+        self.obs = np.zeros((self.rows, num_envs) + obs_space.shape, dtype=obs_space.dtype)
+        self.actions = np.zeros((self.rows, num_envs), dtype=np.int32)
+        self.rewards = np.zeros((self.rows, num_envs), dtype=np.float32)
+        self.terminated = np.zeros((self.rows, num_envs), dtype=bool)
+        self.truncated = np.zeros((self.rows, num_envs), dtype=bool)
+        self.extras = {k: np.zeros((self.rows, num_envs), dtype=np.float32) for k in extras}
+        self.final_obs: dict[tuple[int, int], np.ndarray] = {}   # (row, env) -> real s' at truncation
+        self.pos = 0
+        self.full = False
+
+    def __len__(self) -> int:
+        return (self.rows if self.full else self.pos) * self.n
+
+    @property
+    def nbytes(self) -> int:
+        arrays = [self.obs, self.actions, self.rewards, self.terminated, self.truncated, *self.extras.values()]
+        return int(sum(a.nbytes for a in arrays) + sum(o.nbytes for o in self.final_obs.values()))
+
+    def add(self, obs, actions, rewards, terminated, truncated, real_next, **extras) -> None:
+        p = self.pos
+        for e in range(self.n):                                  # forget overwritten final observations
+            self.final_obs.pop((p, e), None)
+        self.obs[p] = obs
+        self.actions[p] = actions
+        self.rewards[p] = rewards
+        self.terminated[p] = terminated
+        self.truncated[p] = truncated
+        for k, v in extras.items():
+            self.extras[k][p] = v
+        for e in np.nonzero(np.asarray(truncated) & ~np.asarray(terminated))[0]:
+            self.final_obs[(p, int(e))] = np.array(real_next[e], copy=True)
+        self.pos = (p + 1) % self.rows
+        self.full = self.full or self.pos == 0
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        """Uniform over stored transitions whose successor is known: all but the newest row, whose
+        s' (row pos) is not written yet."""
+        filled = self.rows if self.full else self.pos
+        start = self.pos if self.full else 0                     # the oldest row
+        rows = (start + rng.integers(0, filled - 1, size=batch_size)) % self.rows
+        envs = rng.integers(0, self.n, size=batch_size)
+        next_obs = self.obs[(rows + 1) % self.rows, envs].copy()
+        trunc = self.truncated[rows, envs] & ~self.terminated[rows, envs]
+        for i in np.nonzero(trunc)[0]:                           # rare: time limits only
+            next_obs[i] = self.final_obs[(int(rows[i]), int(envs[i]))]
+        return Batch(obs=self.obs[rows, envs], actions=self.actions[rows, envs],
+                     rewards=self.rewards[rows, envs], next_obs=next_obs,
+                     terminated=self.terminated[rows, envs].astype(np.float32),
+                     extras={k: v[rows, envs] for k, v in self.extras.items()})
+
+
+# =============================================================================================
+# Alg. 1 l.5-6 (selection) and l.11 (target) as functions, so that tests can check them directly
+# =============================================================================================
+
+def exploration_logits(q: torch.Tensor, hp: torch.Tensor | None, beta: float, tau: float) -> torch.Tensor:
+    """Logits of Alg. 1 l.5's exploratory draw, Q/tau + beta_t HP, in float64 (so that the audit of
+    Sec. III-D holds to 1e-6 even where Q/tau is large)."""
+    logits = q.double() / tau
+    return logits if hp is None or beta == 0.0 else logits + beta * hp.double()
+
+
+def select_actions(q: torch.Tensor, hp: torch.Tensor | None, beta: float, eps: float, tau: float,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Alg. 1 l.5-6 for a batch of states: with prob. eps a ~ softmax(Q/tau + beta HP), else
+    argmax(Q + beta HP).  Two uniforms per state are drawn every call, whatever the branch, so the
+    random stream does not depend on Q or on HP."""
+    explore = rng.random(q.shape[0]) < eps
+    u = rng.random(q.shape[0])
+    # l.5: inverse-CDF draw from softmax(Q/tau + beta HP), vectorised over states
+    probs = torch.softmax(exploration_logits(q, hp, beta, tau), dim=-1).cpu().numpy()
+    sampled = np.minimum((np.cumsum(probs, axis=1) < u[:, None]).sum(axis=1), q.shape[1] - 1)
+    # l.6: argmax_a [Q(s,a) + beta HP(s,a)]
+    greedy = (exploration_logits(q, hp, beta, 1.0)).argmax(dim=-1).cpu().numpy()
+    return np.where(explore, sampled, greedy)
+
+
+def td_target(rewards: torch.Tensor, terminated: torch.Tensor, next_q: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Alg. 1 l.11: y = r' + gamma (1 - terminated) max_a' Qbar(s', a'); ``next_q`` is Qbar at the
+    real s' (the final observation where the episode was truncated)."""
+    return rewards + gamma * (1.0 - terminated) * next_q.max(dim=1).values
+
+
+# =============================================================================================
+# Plumbing: input checks
+# =============================================================================================
+
+def validate(args: Args, task: Task) -> None:
+    if task.action != "discrete":
+        raise UsageError(f"--algo {args.algo}: needs discrete actions, but {task.name} has continuous ones; use sac/h-sac")
+    for name in ("buffer_size", "batch_size", "target_update", "train_freq", "num_envs", "log_every"):
+        if getattr(args, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+    if args.buffer_size < 2 * args.num_envs:
+        raise UsageError(f"--buffer-size: must hold at least two transitions per env, got {args.buffer_size}")
+    if args.learning_starts < 0 or args.epsilon_steps < 0:
+        raise UsageError("--learning-starts/--epsilon-steps: must be >= 0")
+    if not (0 <= args.end_e <= 1 and 0 <= args.start_e <= 1):
+        raise UsageError(f"--start-e/--end-e: epsilon must lie in [0, 1], got {args.start_e}, {args.end_e}")
+    if args.tau_start <= 0 or args.tau_end <= 0:
+        raise UsageError(f"--tau-start/--tau-end: the Boltzmann temperature must be > 0, got {args.tau_start}, {args.tau_end}")
+    if not 0 <= args.gamma <= 1:
+        raise UsageError(f"--gamma: expected a discount in [0, 1], got {args.gamma}")
+
+
+# =============================================================================================
+# Training
+# =============================================================================================
+
+def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
+    """Train one run; returns the run's summary (with ``run_dir``).  ``inspect``, when given (tests),
+    receives the replay buffer, the network and the hook at the end."""
+    # ---- not in Alg. 1: seeding, envs, run folder ------------------------------------------
+    rng = seed_everything(args.seed)                             # action-selection draws
+    rng_replay = np.random.default_rng(args.seed + 1)            # replay sampling draws
+    device = torch.device(args.device)
+    envs = make_vector_env(task, args.num_envs, args.seed, train=True, alpha=args.alpha_v)
+    if not isinstance(envs.single_action_space, spaces.Discrete):
+        raise UsageError(f"--algo {args.algo}: {task.name} has no discrete action space")
+    n_act = int(envs.single_action_space.n)
+    N = args.num_envs
+
+    # ---- Alg. 1 input: Q_theta, target Qbar, replay D ---------------------------------------
+    q_net = QNetwork(envs.single_observation_space, n_act, task.network).to(device)
+    target = QNetwork(envs.single_observation_space, n_act, task.network).to(device)
+    target.load_state_dict(q_net.state_dict())
+    optimizer = torch.optim.Adam(q_net.parameters(), lr=args.learning_rate,
+                                 betas=(args.adam_beta1, args.adam_beta2), weight_decay=args.weight_decay)
+    use_hp = args.beta0 > 0
+    hook = None
+    if use_hp:
+        hook = PriorHook(args, envs.single_observation_space, envs.single_action_space, str(device))
+    rb = ReplayBuffer(args.buffer_size, N, envs.single_observation_space,
+                      extras=("reward", "phi_s", "phi_next", "violation") if use_hp else ())
+
+    def to_t(x: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(x, device=device)
+
+    def greedy_policy(o: np.ndarray) -> np.ndarray:            # evaluation: greedy Q, no prior
+        with torch.no_grad():
+            return q_net(to_t(o)).argmax(dim=1).cpu().numpy()
+
+    run = Run(args, task, metrics=("td_loss", "q_mean", "epsilon", "tau", "beta", "kl_prior", "audit_err"))
+    run.start()
+    # Alg. 1 l.2: s <- env.reset()  (vector env: later resets happen inside step, SAME_STEP mode)
+    obs, info = envs.reset(seed=args.seed)
+    phi_s = vector_phi(info, N)                                  # Phi(s) of the current observation
+    global_step, loss_v, q_mean = 0, float("nan"), float("nan")
+    next_log = args.log_every
+
+    # Alg. 1 l.1/l.3: episodes run inside the vector env; the loop counts agent steps
+    while global_step < args.total_steps and not run.should_stop:
+        run.maybe_evaluate(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal))
+        eps = epsilon_schedule(global_step, args.start_e, args.end_e, args.epsilon_steps)
+        tau = tau_schedule(global_step, args.total_steps, args.tau_start, args.tau_end)
+        beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)
+        with torch.no_grad():
+            q = q_net(to_t(obs))                                 # Q_theta(s, .)  [N, A]
+            hp = h_hat = None
+            if use_hp:
+                # HP(s, .) from the sub-scores of Sec. III-A; danda's A_hat = Q - mean_a Q
+                adv = (q - q.mean(dim=1, keepdim=True)).cpu().numpy()
+                hp, h_hat = hook.scores(obs, adv, info, phi_s)
+            # Alg. 1 l.4-6: heuristic-biased selection (exploratory Boltzmann branch / greedy branch)
+            actions = select_actions(q, hp, beta_t, eps, tau, rng)
+
+        # Alg. 1 l.7: s', r, done <- env.step(a)
+        next_obs, reward, terminated, truncated, info = envs.step(actions)
+        global_step += N
+        run.track(reward, terminated, truncated, global_step)
+        done = np.logical_or(terminated, truncated)
+
+        # Alg. 1 l.8: potential-based shaping; Phi(s') = 0 at termination, real final obs at truncation
+        phi_next = next_potential(info, terminated, truncated)
+        r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
+
+        # Alg. 1 l.9: store (s, a, r', s', terminated) in D; s <- s'
+        extras = {}
+        if use_hp:
+            extras = dict(reward=reward, phi_s=phi_s, phi_next=phi_next,
+                          violation=final_info_field(info, "violation", done))
+        rb.add(obs, actions, r_shaped, terminated, truncated, real_next_obs(next_obs, info, done), **extras)
+        obs, phi_s = next_obs, vector_phi(info, N)               # next episode's first obs where done
+
+        # Alg. 1 l.10-12: TD update (not in Alg. 1: warm-start, one update every train_freq steps)
+        n_updates = global_step // args.train_freq - (global_step - N) // args.train_freq
+        if global_step >= args.learning_starts and len(rb) > N:
+            for _ in range(n_updates):
+                b = rb.sample(args.batch_size, rng_replay)
+                # Alg. 1 l.11: y <- r' + gamma (1 - terminated) max_a' Qbar(s', a')
+                with torch.no_grad():
+                    next_q = target(to_t(b.next_obs))
+                    y = td_target(to_t(b.rewards), to_t(b.terminated), next_q, args.gamma)
+                q_sa = q_net(to_t(b.obs)).gather(1, to_t(b.actions).long()[:, None]).squeeze(1)
+                # Alg. 1 l.12: gradient step (Huber loss and grad-norm clip 10, Sec. IV-D)
+                loss = F.smooth_l1_loss(q_sa, y)
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(q_net.parameters(), args.max_grad_norm)
+                optimizer.step()
+                loss_v, q_mean = float(loss.detach()), float(q_sa.detach().mean())
+                if use_hp:
+                    # HP memory: the TD errors of this batch, and bheda's Var_a' Qbar(s', a') (0 if absorbing)
+                    delta = (y - q_sa.detach()).cpu().numpy()
+                    next_qvar = (next_q.var(dim=1, unbiased=False) * (1.0 - to_t(b.terminated))).cpu().numpy()
+                    hook.observe(b.obs, b.actions, delta, b.extras["reward"], b.extras["phi_s"],
+                                 b.extras["phi_next"], b.extras["violation"] > 0.5, next_qvar)
+
+        # Alg. 1 l.13: periodically Qbar <- Q_theta (every target_update agent steps)
+        if global_step // args.target_update > (global_step - N) // args.target_update:
+            target.load_state_dict(q_net.state_dict())
+
+        # ---- not in Alg. 1: training metrics, with the audit of Sec. III-D at this acting step ----
+        if global_step >= next_log:
+            next_log += args.log_every
+            kl = audit = 0.0
+            if use_hp and beta_t > 0:
+                base = exploration_logits(q, None, 0.0, tau)       # pi = softmax(Q/tau)
+                biased = exploration_logits(q, hp, beta_t, tau)      # pi' = softmax(Q/tau + beta HP), as sampled
+                kl = float(kl_biased_vs_base(base, biased))
+                dec = hook.prior.decompose(base, h_hat.double(), beta_t)
+                log_odds = torch.log_softmax(biased, -1) - torch.log_softmax(base, -1)
+                audit = float((dec.contrib.sum(-1) - dec.log_z[:, None] - log_odds).abs().max())
+            run.log(global_step, td_loss=loss_v, q_mean=q_mean, epsilon=eps, tau=tau, beta=beta_t,
+                    kl_prior=kl, audit_err=audit)
+
+    # ---- not in Alg. 1: a last evaluation of the final policy, then the summary ----------------
+    if not run.eval_history or run.eval_history[-1][0] != global_step:
+        run.next_eval = global_step
+        run.maybe_evaluate(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal))
+    envs.close()
+    summary = run.finish(global_step, replay_mb=round(rb.nbytes / 2 ** 20, 1))
+    summary["run_dir"] = str(run.dir)
+    if inspect is not None:
+        inspect.update(replay=rb, q_net=q_net, hook=hook)
+    return summary
