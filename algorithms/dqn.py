@@ -366,9 +366,7 @@ def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
                     kl_prior=kl, audit_err=audit)
 
     # ---- not in Alg. 1: a last evaluation of the final policy, then the summary ----------------
-    if not run.eval_history or run.eval_history[-1][0] != global_step:
-        run.next_eval = global_step
-        run.maybe_evaluate(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal))
+    run.final_evaluate(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal))
     envs.close()
     summary = run.finish(global_step, replay_mb=round(rb.nbytes / 2 ** 20, 1))
     summary["run_dir"] = str(run.dir)

@@ -265,9 +265,10 @@ class Run:
     def eval_due(self, step: int) -> bool:
         return step >= self.next_eval
 
-    def maybe_evaluate(self, step: int, policy: Callable[[np.ndarray], np.ndarray], beta: float = 0.0) -> bool:
-        """Evaluate when the schedule says so; returns True if it did."""
-        if not self.eval_due(step):
+    def maybe_evaluate(self, step: int, policy: Callable[[np.ndarray], np.ndarray], beta: float = 0.0,
+                       force: bool = False) -> bool:
+        """Evaluate when the schedule says so (or now, with ``force``); returns True if it did."""
+        if not (force or self.eval_due(step)):
             return False
         while self.next_eval <= step:
             self.next_eval += self.eval_every
@@ -300,6 +301,11 @@ class Run:
             returns += np.where(running, reward, 0.0)
             running &= ~np.logical_or(terminated, truncated)
         return returns.tolist()
+
+    def final_evaluate(self, step: int, policy: Callable[[np.ndarray], np.ndarray], beta: float = 0.0) -> None:
+        """Evaluate the final policy unless an evaluation at this very step exists already."""
+        if not self.eval_history or self.eval_history[-1][0] != step:
+            self.maybe_evaluate(step, policy, beta, force=True)
 
     # ---- the end ---------------------------------------------------------------------------
     def finish(self, step: int, status: str = "finished", reason: str = "", **extra: Any) -> dict:
