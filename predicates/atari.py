@@ -15,7 +15,7 @@ Addresses were checked by driving the games (``tests/test_tasks.py`` repeats the
 
 ==============  =========================================================================
 Pong            13 = opponent score, 14 = player score, 51 = player paddle position
-Breakout        76/77 = score (BCD), 57 = lives, 0..29 = brick bitmap, 72 = paddle x
+Breakout        76/77 = score (BCD), 57 = lives, 0..35 = brick bitmap, 72 = paddle x
 SpaceInvaders   102/104 = score (BCD), 17 = invaders left, 73 = lives, 28 = cannon x
 MsPacman        120/121 = score (BCD), 119 = dots eaten, 123 = lives (low 3 bits + 1),
                 10/16 = player x/y
@@ -146,12 +146,13 @@ class PongPredicates(AtariPredicates):
         return [(player - opp + 21.0) / 42.0, 1.0 - opp / 21.0]
 
 
-#: bits set in Breakout's brick bitmap (bytes 0..29) for a full wall; each brick hit clears two
-BREAKOUT_FULL_WALL_BITS = 228
+#: bits set in Breakout's brick bitmap (bytes 0..35) for a full wall; each brick hit clears two.
+#: (Bytes 30..35 belong to the bitmap too: some hits clear their bits, found by driving the game.)
+BREAKOUT_FULL_WALL_BITS = 240
 
 
 class BreakoutPredicates(AtariPredicates):
-    """Breakout.  bricks_cleared = 1 - popcount(bytes 0..29) / 228 (a full wall sets 228 bits of
+    """Breakout.  bricks_cleared = 1 - popcount(bytes 0..35) / 240 (a full wall sets 240 bits of
     the brick bitmap, a hit clears 2; when the second wall is drawn it falls back towards 0);
     lives = byte 57 / its value at reset (via ALE's counter); no_loop with byte 72 (paddle x).
     Score bytes for progress: 77 (low BCD) and 76 (high BCD).  Safety: byte 57 fell (a life was lost)."""
@@ -161,7 +162,7 @@ class BreakoutPredicates(AtariPredicates):
     pos_bytes = (72,)
 
     def game_psi(self, ram):
-        bits = int(np.unpackbits(ram[0:30].astype(np.uint8)).sum())
+        bits = int(np.unpackbits(ram[0:36].astype(np.uint8)).sum())
         return [1.0 - bits / BREAKOUT_FULL_WALL_BITS, self.survival()]
 
 
@@ -178,14 +179,16 @@ class SpaceInvadersPredicates(AtariPredicates):
         return [(36.0 - float(ram[17])) / 36.0, self.survival()]
 
 
-#: dots of the first maze counted by MsPacman's byte 119 (power pellets are not counted there)
+#: pellets of the first maze: 150 dots + 4 power pellets (counted as 4x2-pixel blobs on the
+#: reset frame); byte 119 counts both kinds (+1 on a 10-point and on a 50-point reward)
 MSPACMAN_DOTS = 154
 
 
 class MsPacmanPredicates(AtariPredicates):
-    """MsPacman.  pellets_eaten = byte 119 / 154 (byte 119 counts the dots eaten in the current
-    maze; 154 is our reading of the first maze's dot count, clipped to 1); lives = ALE's counter,
-    i.e. (byte 123 & 7) + 1, over its reset value; no_loop with bytes 10/16 (player x/y).
+    """MsPacman.  pellets_eaten = byte 119 / 154 (byte 119 counts the pellets eaten in the current
+    maze; the first maze has 150 dots and 4 power pellets; clipped to 1 for later mazes);
+    lives = ALE's counter, i.e. (byte 123 & 7) + 1, over its reset value;
+    no_loop with bytes 10/16 (player x/y).
     Score bytes: 120 (low BCD), 121 (next BCD byte).  Safety: the life counter fell."""
 
     names = ("pellets_eaten", "lives", "no_loop")
