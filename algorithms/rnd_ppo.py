@@ -1,0 +1,219 @@
+"""RND-PPO: PPO with a Random Network Distillation exploration bonus (Burda et al. 2018), ``rnd-ppo``.
+
+The exploration baseline of Sec. IV-B/IV-D.  It has no HP and no HR (beta0 = lambda = 0).
+
+    target f (fixed, random) and predictor f_hat (trained): MLP [256, 256] -> 128-dim embedding
+    for update = 1 .. U:
+        lr <- lr0 * (1 - (update - 1) / U)
+        collect a T-step rollout from pi_theta (as PPO; keep the real s' of every transition)
+        update the running mean/std of observations with the rollout's s'; x = clip((s' - mu) / sd, -5, 5)
+        intrinsic reward  i_t = mean_j (f_hat(x)_j - f(x)_j)^2            (prediction error: high when new)
+        normalise         i_t <- i_t / std of the running discounted intrinsic return
+        two value heads   V_E (extrinsic, episodic) and V_I (intrinsic, non-episodic: an episode end is
+                          never terminal for the bonus, we bootstrap from V_I(real final obs))
+        advantages        A = A_E + c_t * A_I,  c_t = 0.25 annealed to 0 over the last 25% of the budget
+        PPO epochs on A; value loss on both heads; predictor loss E[(f_hat(x) - f(x))^2] in the same step
+
+Readings (README, deviations): one network with two value heads (as Burda et al.); the extrinsic
+discount is the paper's 0.99 and so is the intrinsic one; the predictor trains on every sample of each
+minibatch; observation statistics start from the first rollout (no random warm-up rollout).
+The network, GAE and the PPO losses are ``algorithms/ppo.py``'s.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from algorithms import ppo
+from algorithms.ppo import ActorCritic, env_action, gae, greedy_policy, obs_tensor, policy_loss, value_loss
+from hp_hr.cli import arg
+from hp_hr.envs import make_vector_env, real_next_obs
+from hp_hr.networks import layer_init
+from hp_hr.prior import RunningNorm
+from hp_hr.runlog import Run
+from hp_hr.schedules import rnd_weight_schedule
+from hp_hr.seeding import seed_everything
+
+
+@dataclass
+class Args(ppo.Args):
+    int_coef: float = arg(0.25, "intrinsic-reward weight c (annealed to 0 over the last 25%% of the budget)")
+    int_anneal: float = arg(0.25, "fraction of the budget over which the intrinsic weight goes to 0")
+    int_gamma: float = arg(0.99, "discount of the intrinsic return")
+    rnd_embed: int = arg(128, "RND embedding size")
+    obs_clip: float = arg(5.0, "clip of the normalised RND input")
+
+
+validate = ppo.validate
+
+
+# ---------------------------------------------------------------------------------------------
+# Random Network Distillation
+# ---------------------------------------------------------------------------------------------
+
+def rnd_mlp(in_dim: int, out_dim: int) -> nn.Sequential:
+    return nn.Sequential(layer_init(nn.Linear(in_dim, 256)), nn.ReLU(), layer_init(nn.Linear(256, 256)), nn.ReLU(),
+                         layer_init(nn.Linear(256, out_dim)))
+
+
+class RND(nn.Module):
+    """A fixed random target and a trained predictor; ``forward`` gives the per-sample error."""
+
+    def __init__(self, obs_dim: int, embed: int = 128, obs_clip: float = 5.0):
+        super().__init__()
+        self.target = rnd_mlp(obs_dim, embed)
+        self.predictor = rnd_mlp(obs_dim, embed)
+        for p in self.target.parameters():
+            p.requires_grad_(False)
+        self.obs_norm = RunningNorm(obs_dim)         # running mean / variance of the RND input
+        self.obs_clip = obs_clip
+
+    def normalise(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs.reshape(obs.shape[0], -1).float()
+        mu = torch.as_tensor(self.obs_norm.mean, dtype=torch.float32, device=x.device)
+        sd = torch.as_tensor(self.obs_norm.std, dtype=torch.float32, device=x.device)
+        return torch.clamp((x - mu) / sd, -self.obs_clip, self.obs_clip)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Prediction error mean_j (f_hat(x)_j - f(x)_j)^2 for normalised inputs ``x`` ``[B, obs_dim]``."""
+        return ((self.predictor(x) - self.target(x)) ** 2).mean(-1)
+
+
+METRICS = ("policy_loss", "value_loss", "value_loss_int", "rnd_loss", "entropy", "approx_kl", "clip_frac",
+           "explained_variance", "intrinsic_reward", "int_weight", "learning_rate")
+
+
+def train(args: Args, task) -> dict:
+    seed_everything(args.seed)
+    device = torch.device(args.device)
+    n, T = args.num_envs, args.steps_per_update // args.num_envs
+    batch = n * T
+    num_updates = args.total_steps // batch
+
+    envs = make_vector_env(task, n, args.seed, train=True, alpha=args.alpha_v)
+    obs_space, act_space = envs.single_observation_space, envs.single_action_space
+    agent = ActorCritic(obs_space, act_space, task.network, value_heads=2).to(device)   # [V_E, V_I]
+    rnd = RND(int(np.prod(obs_space.shape)), args.rnd_embed, args.obs_clip).to(device)
+    params = list(agent.parameters()) + list(rnd.predictor.parameters())
+    optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=args.adam_eps)
+    ret_norm = RunningNorm(1)                          # running variance of the discounted intrinsic return
+    int_return = np.zeros(n)                           # the per-env discounted intrinsic return so far
+
+    obs_dtype = torch.uint8 if obs_space.dtype == np.uint8 else torch.float32
+    b_obs, b_next = (torch.zeros((T, n) + obs_space.shape, dtype=obs_dtype, device=device) for _ in range(2))
+    b_act = torch.zeros((T, n) + act_space.shape, dtype=torch.long if agent.discrete else torch.float32, device=device)
+    b_logp, b_rew = (torch.zeros((T, n), device=device) for _ in range(2))
+    b_val, b_nextv = (torch.zeros((T, n, 2), device=device) for _ in range(2))
+    b_term, b_trunc = (torch.zeros((T, n), dtype=torch.bool, device=device) for _ in range(2))
+
+    run = Run(args, task, metrics=METRICS)
+    policy = greedy_policy(agent, act_space, device)
+    run.start()
+    obs, info = envs.reset(seed=args.seed)
+    run.maybe_evaluate(0, policy, 0.0)
+    global_step = 0
+
+    for update in range(1, num_updates + 1):
+        lr = args.learning_rate * (1.0 - (update - 1) / num_updates) if args.anneal_lr else args.learning_rate
+        optimizer.param_groups[0]["lr"] = lr
+
+        # ---- collect a T-step rollout from pi_theta ------------------------------------------
+        for t in range(T):
+            global_step += n
+            obs_t = obs_tensor(obs, device)
+            with torch.no_grad():
+                head, value = agent(obs_t)
+                dist = agent.dist(head)
+                action = dist.sample()
+                logp = dist.log_prob(action)
+            b_obs[t], b_act[t], b_logp[t], b_val[t] = obs_t, action, logp, value
+            next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
+            done = np.logical_or(terminated, truncated)
+            run.track(reward, terminated, truncated, global_step)
+            b_rew[t] = torch.as_tensor(reward, dtype=torch.float32, device=device)
+            b_term[t] = torch.as_tensor(terminated, device=device)
+            b_trunc[t] = torch.as_tensor(truncated, device=device)
+            # the real s' of every transition: the RND input, and V(s') where an episode ended
+            real = obs_tensor(real_next_obs(next_obs, info, done), device)
+            b_next[t] = real
+            if done.any():
+                mask = torch.as_tensor(done, device=device)
+                with torch.no_grad():
+                    b_nextv[t, mask] = agent.value(real[mask])
+            obs = next_obs
+            run.maybe_evaluate(global_step, policy, 0.0)
+            if run.should_stop:
+                break
+        if run.should_stop:
+            break
+
+        # ---- the intrinsic reward: prediction error on the normalised s', over a running std ----
+        flat_next = b_next.reshape(batch, -1)
+        rnd.obs_norm.update(flat_next.float().cpu().numpy())
+        with torch.no_grad():
+            int_raw = rnd(rnd.normalise(flat_next)).reshape(T, n)
+        raw_np = int_raw.cpu().numpy().astype(np.float64)
+        disc = np.zeros((T, n))
+        for t in range(T):                              # the discounted intrinsic return, per env
+            int_return = int_return * args.int_gamma + raw_np[t]
+            disc[t] = int_return
+        ret_norm.update(disc.reshape(-1, 1))
+        int_rew = int_raw / float(np.sqrt(ret_norm.var[0] + 1e-8))
+
+        # ---- returns and advantages: extrinsic (episodic) and intrinsic (non-episodic) ----------
+        with torch.no_grad():
+            last_v = agent.value(obs_tensor(obs, device))
+        next_values = torch.cat([b_val[1:], last_v[None]])
+        next_values[b_trunc] = b_nextv[b_trunc]                       # extrinsic: bootstrap at time limits
+        adv_e, ret_e = gae(b_rew, b_val[..., 0], next_values[..., 0], b_term, b_trunc, args.gamma, args.gae_lambda)
+        done_t = b_term | b_trunc
+        next_vi = torch.where(done_t, b_nextv[..., 1], next_values[..., 1])  # intrinsic: V_I(real s') always
+        adv_i, ret_i = gae(int_rew, b_val[..., 1], next_vi, torch.zeros_like(done_t), done_t,
+                           args.int_gamma, args.gae_lambda)
+        int_weight = rnd_weight_schedule(args.int_coef, global_step, args.total_steps, args.int_anneal)
+        advantages = adv_e + int_weight * adv_i
+
+        # ---- the PPO update with two value heads and the predictor's distillation loss ---------
+        f_obs = b_obs.reshape((batch,) + obs_space.shape)
+        f_next = rnd.normalise(flat_next)
+        f_act = b_act.reshape((batch,) + act_space.shape)
+        f_logp, f_adv = b_logp.reshape(-1), advantages.reshape(-1)
+        f_ret = torch.stack([ret_e, ret_i], -1).reshape(batch, 2)
+        f_val = b_val.reshape(batch, 2)
+        stats = {k: [] for k in ("policy_loss", "value_loss", "value_loss_int", "rnd_loss", "entropy",
+                                 "approx_kl", "clip_frac")}
+        for _ in range(args.update_epochs):
+            perm = torch.randperm(batch, device=device)
+            for start in range(0, batch, args.minibatch_size):
+                idx = perm[start:start + args.minibatch_size]
+                head, new_v = agent(f_obs[idx])
+                dist = agent.dist(head)
+                pg_loss, info_pg = policy_loss(dist.log_prob(f_act[idx]), f_logp[idx], f_adv[idx],
+                                               args.clip_coef, args.norm_adv)
+                v_e = value_loss(new_v[:, 0], f_val[idx, 0], f_ret[idx, 0], args.clip_coef, args.clip_vloss)
+                v_i = value_loss(new_v[:, 1], f_val[idx, 1], f_ret[idx, 1], args.clip_coef, args.clip_vloss)
+                rnd_loss = rnd(f_next[idx]).mean()
+                entropy = dist.entropy().mean()
+                loss = pg_loss - args.ent_coef * entropy + args.vf_coef * (v_e + v_i) + rnd_loss
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+                optimizer.step()
+                for key, val in (("policy_loss", pg_loss.item()), ("value_loss", v_e.item()),
+                                 ("value_loss_int", v_i.item()), ("rnd_loss", rnd_loss.item()),
+                                 ("entropy", entropy.item()), *info_pg.items()):
+                    stats[key].append(val)
+
+        var_ret = f_ret[:, 0].var()
+        explained = float(1 - (f_ret[:, 0] - f_val[:, 0]).var() / var_ret) if var_ret > 0 else float("nan")
+        run.log(global_step, **{k: float(np.mean(v)) for k, v in stats.items()}, explained_variance=explained,
+                intrinsic_reward=float(int_raw.mean()), int_weight=int_weight, learning_rate=lr)
+
+    run.final_evaluate(global_step, policy)           # the final policy's evaluation
+    envs.close()
+    summary = run.finish(global_step)
+    summary["run_dir"] = str(run.dir)
+    return summary

@@ -1,0 +1,116 @@
+"""RND-PPO (algorithms/rnd_ppo.py): the bonus falls as a state is revisited, the target stays fixed,
+the weight schedule (in code and in the log), determinism, learning, CLI smoke on every task."""
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import run as entry
+from algorithms import rnd_ppo
+from hp_hr.runlog import run_dir
+from hp_hr.schedules import rnd_weight_schedule
+from predicates.registry import all_tasks, get_task
+
+TINY = ["--num-envs", "2", "--steps-per-update", "32", "--minibatch-size", "16", "--update-epochs", "2"]
+
+
+def train_cli(tmp_path, algo, env, *extra, seed=0):
+    argv = ["--algo", algo, "--env", env, "--seed", str(seed), "--out", str(tmp_path), "--quiet", *extra]
+    assert entry.main(argv) == 0
+    return run_dir(tmp_path, env, algo, seed)
+
+
+def read_csv(path: Path, drop=()):
+    with open(path) as fh:
+        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(fh)]
+
+
+def metric(rows, key):
+    return [float(r[key]) for r in rows if r.get(key, "") != ""]
+
+
+def test_intrinsic_reward_falls_as_a_state_is_revisited():
+    torch.manual_seed(0)
+    rnd = rnd_ppo.RND(obs_dim=4, embed=128)
+    opt = torch.optim.Adam(rnd.predictor.parameters(), lr=1e-3)
+    visited = torch.tensor([[0.5, -1.0, 0.2, 1.5]])
+    novel = torch.tensor([[-2.0, 1.0, 1.5, -0.5]])
+    target_before = [p.clone() for p in rnd.target.parameters()]
+    first = rnd(visited).item()
+    errors = []
+    for _ in range(50):                               # 50 visits, each one a predictor step
+        loss = rnd(visited).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        errors.append(rnd(visited).item())
+    assert errors[-1] < 0.1 * first
+    assert all(b <= a * 1.05 for a, b in zip(errors, errors[1:]))   # falling (up to Adam's wobble)
+    assert rnd(novel).item() > 10 * errors[-1]                       # a new state still pays
+    assert all(torch.equal(a, b) for a, b in zip(target_before, rnd.target.parameters()))
+
+
+def test_weight_schedule():
+    assert rnd_weight_schedule(0.25, 0, 1000) == 0.25
+    assert rnd_weight_schedule(0.25, 750, 1000) == 0.25
+    assert rnd_weight_schedule(0.25, 875, 1000) == pytest.approx(0.125)
+    assert rnd_weight_schedule(0.25, 1000, 1000) == 0.0
+    assert rnd_ppo.Args().int_coef == 0.25 and rnd_ppo.Args().int_anneal == 0.25
+
+
+def test_run_logs_the_schedule_and_a_positive_bonus(tmp_path):
+    d = train_cli(tmp_path, "rnd-ppo", "CartPole-v1", *TINY, "--total-steps", "320", "--eval-every", "160",
+                  "--eval-episodes", "1", "--no-early-stop")
+    rows = [r for r in read_csv(d / "train.csv") if r["int_weight"] != ""]
+    steps, weights = metric(rows, "step"), metric(rows, "int_weight")
+    assert weights == pytest.approx([rnd_weight_schedule(0.25, s, 320) for s in steps])
+    assert weights[0] == 0.25 and weights[-1] == 0.0
+    assert all(x > 0 for x in metric(rows, "intrinsic_reward"))
+    again = train_cli(tmp_path / "again", "rnd-ppo", "CartPole-v1", *TINY, "--total-steps", "320",
+                      "--eval-every", "160", "--eval-episodes", "1", "--no-early-stop")
+    assert read_csv(d / "train.csv", ("sps",)) == read_csv(again / "train.csv", ("sps",))
+
+
+def test_rnd_ppo_has_no_hooks(capsys):
+    with pytest.raises(SystemExit):
+        entry.main(["--algo", "rnd-ppo", "--env", "CartPole-v1", "--beta0", "0.5", "--quiet"])
+    assert "--beta0" in capsys.readouterr().err
+
+
+def test_rnd_ppo_learns_cartpole(tmp_path):
+    """~10 s; random play scores ~20."""
+    d = train_cli(tmp_path, "rnd-ppo", "CartPole-v1", "--total-steps", "16384", "--eval-every", "4096",
+                  "--no-early-stop")
+    returns = metric(read_csv(d / "evals.csv"), "return_mean")
+    assert np.mean(returns[-3:]) > 200, returns
+
+
+def short_evaluate(self, policy):
+    """Smoke tests only: one evaluation episode cut at 20 steps (Atari episodes run for minutes)."""
+    env = self.task.make_env(train=False, with_predicates=False)
+    obs, _ = env.reset(seed=0)
+    total = 0.0
+    for _ in range(20):
+        action = policy(obs[None])[0]
+        assert env.action_space.contains(action)
+        obs, r, term, trunc, _ = env.step(action)
+        total += float(r)
+        if term or trunc:
+            break
+    env.close()
+    return [total]
+
+
+@pytest.mark.parametrize("task_name", list(all_tasks()))
+def test_cli_smoke_every_task(task_name, tmp_path, monkeypatch):
+    from hp_hr.runlog import Run
+    monkeypatch.setattr(Run, "evaluate", short_evaluate)
+    if "rnd-ppo" not in get_task(task_name).algos:
+        pytest.skip(f"rnd-ppo is not offered on {task_name}")
+    d = train_cli(tmp_path, "rnd-ppo", task_name, *TINY, "--total-steps", "64", "--eval-every", "32",
+                  "--no-early-stop")
+    for name in ("config.json", "evals.csv", "train.csv", "summary.json"):
+        assert (d / name).exists(), name
+    assert [int(r["step"]) for r in read_csv(d / "evals.csv")] == [0, 32, 64]
