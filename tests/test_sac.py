@@ -1,0 +1,270 @@
+"""SAC / H-SAC (algorithms/sac.py): the pieces of the update, the SIR draw, the contracts of run.py.
+
+Budgets are tiny; the one learning check (Pendulum-v1) is the slowest test.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+import run
+from algorithms import sac
+from predicates.registry import all_tasks
+
+TINY = ["--total-steps", "400", "--learning-starts", "150", "--batch-size", "32", "--eval-every", "200",
+        "--eval-episodes", "1", "--no-early-stop", "--quiet", "--log-every", "100"]
+
+
+def _evals(run_dir) -> list[list[str]]:
+    """evals.csv without the wall-clock column."""
+    with open(f"{run_dir}/evals.csv") as fh:
+        rows = list(csv.reader(fh))
+    drop = rows[0].index("wall_s")
+    return [[v for i, v in enumerate(r) if i != drop] for r in rows]
+
+
+def _train(root, algo: str, *extra: str, sub: str) -> str:
+    """One tiny Pendulum-v1 run through run.py; returns its run folder."""
+    argv = ["--algo", algo, "--env", "Pendulum-v1", "--out", str(root / sub), *TINY, *extra]
+    assert run.main(argv) == 0
+    return str(root / sub / "Pendulum-v1" / algo / "seed0")
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory) -> dict[str, str]:
+    """Four tiny runs shared by the whole-run tests: sac twice, h-sac with the hooks off, h-sac."""
+    root = tmp_path_factory.mktemp("sac_runs")
+    return {"sac": _train(root, "sac", sub="sac"), "sac_again": _train(root, "sac", sub="sac2"),
+            "hsac_off": _train(root, "h-sac", "--beta0", "0", "--lam", "0", sub="off"),
+            "hsac": _train(root, "h-sac", sub="on")}            # beta0 = 0.6, lam = 0.5 (defaults)
+
+
+# ---------------------------------------------------------------------------------------------
+# the tanh-squashed Gaussian
+# ---------------------------------------------------------------------------------------------
+
+def test_squashed_log_prob_matches_torch_transformed_distribution():
+    """Our change-of-variables formula equals torch's own TransformedDistribution (independent code),
+    on an asymmetric action box [-1, 3] x [-2, 2], including actions close to the bounds."""
+    torch.manual_seed(0)
+    f64 = torch.float64                      # float64 so that torch's atanh(a) recovers u accurately
+    mean = torch.tensor([[0.3, -1.0]], dtype=f64).expand(4000, 2)
+    log_std = torch.tensor([[-0.5, 0.7]], dtype=f64).expand(4000, 2)
+    low, high = torch.tensor([-1.0, -2.0], dtype=f64), torch.tensor([3.0, 2.0], dtype=f64)
+    scale, bias = (high - low) / 2, (high + low) / 2
+    u = mean + log_std.exp() * torch.randn(4000, 2, dtype=f64)
+    a = torch.tanh(u) * scale + bias
+    ours = sac.squashed_gaussian_log_prob(u, mean, log_std, scale)
+    dist = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mean, log_std.exp()),
+        [torch.distributions.TanhTransform(cache_size=1), torch.distributions.AffineTransform(bias, scale)])
+    ref = dist.log_prob(a).sum(-1)
+    ok = torch.isfinite(ref)                 # where |tanh(u)| rounds to 1 torch's inverse overflows
+    assert ok.float().mean() > 0.99
+    torch.testing.assert_close(ours[ok], ref[ok], atol=1e-6, rtol=1e-6)
+
+
+def test_squashed_density_integrates_to_one_and_matches_histogram():
+    """In 1-D on [-2, 2]: exp(log pi) integrates to 1 over the box, and Monte-Carlo samples of the
+    actor's sampler fall into bins with the probabilities the density predicts (tolerance 0.01)."""
+    scale = torch.tensor([2.0])
+    mean, log_std = torch.tensor([0.4]), torch.tensor([0.2])
+    grid_a = torch.linspace(-2 + 1e-5, 2 - 1e-5, 200_001, dtype=torch.float64)
+    u = torch.atanh(grid_a / 2.0)
+    dens = sac.squashed_gaussian_log_prob(u[:, None], mean.double(), log_std.double(), scale.double()).exp()
+    assert torch.trapezoid(dens, grid_a).item() == pytest.approx(1.0, abs=2e-3)
+
+    torch.manual_seed(1)
+    draws = torch.tanh(mean + log_std.exp() * torch.randn(200_000)) * 2.0
+    edges = torch.linspace(-2, 2, 9, dtype=torch.float64)
+    emp = torch.histc(draws.double(), bins=8, min=-2, max=2) / len(draws)
+    pred = torch.stack([torch.trapezoid(dens[(grid_a >= lo) & (grid_a < hi)], grid_a[(grid_a >= lo) & (grid_a < hi)])
+                        for lo, hi in zip(edges[:-1], edges[1:])])
+    assert (emp - pred).abs().max().item() < 0.01
+
+
+def test_actor_sample_shapes_bounds_and_mean_action():
+    obs_space = spaces.Box(-1, 1, (3,), np.float32)
+    act_space = spaces.Box(np.array([-2.0, 0.0], np.float32), np.array([2.0, 1.0], np.float32))
+    torch.manual_seed(0)
+    actor = sac.Actor(obs_space, act_space, "mlp")
+    obs = torch.randn(5, 3)
+    a, logp = actor.sample(obs, 7)
+    assert a.shape == (5, 7, 2) and logp.shape == (5, 7)
+    assert (a[..., 0].abs() <= 2).all() and (a[..., 1] >= 0).all() and (a[..., 1] <= 1).all()
+    mean, _ = actor(obs)
+    torch.testing.assert_close(actor.mean_action(obs), torch.tanh(mean) * actor.scale + actor.bias)
+
+
+# ---------------------------------------------------------------------------------------------
+# the soft TD target: termination cuts the bootstrap, truncation does not
+# ---------------------------------------------------------------------------------------------
+
+def test_soft_td_target_on_a_hand_built_batch():
+    # rows: ongoing, terminated, truncated by the time limit (s' = real final obs, terminated = 0)
+    reward = torch.tensor([1.0, -1.0, 0.5])
+    terminated = torch.tensor([0.0, 1.0, 0.0])
+    q1, q2 = torch.tensor([10.0, 10.0, 4.0]), torch.tensor([12.0, 8.0, 3.0])
+    logp = torch.tensor([-1.0, 2.0, 0.5])
+    y = sac.soft_td_target(reward, terminated, q1, q2, logp, alpha=0.2, gamma=0.9)
+    expect = torch.tensor([1.0 + 0.9 * (10.0 + 0.2),      # min(10, 12) - 0.2 * (-1)
+                           -1.0,                          # terminated: no bootstrap at all
+                           0.5 + 0.9 * (3.0 - 0.2 * 0.5)])  # truncated: bootstraps from the final obs
+    torch.testing.assert_close(y, expect)
+
+
+def test_replay_keeps_final_observation_at_time_limit(tmp_path):
+    """Through the loop's own code path: a vector env whose episodes are truncated every 5 steps.
+    The stored s' of a truncated transition is the real final observation (not the next episode's
+    reset observation), terminated stays 0, and ongoing transitions chain s'_t == s_{t+1}."""
+    import gymnasium as gym
+    from hp_hr.envs import make_vector_env, real_next_obs
+    from hp_hr.task import Task
+    task = Task(name="Pendulum5", gym_id="Pendulum-v1", build=lambda train: gym.make("Pendulum-v1", max_episode_steps=5),
+                domain="classic", action="continuous", network="mlp", budget=20, eval_every=10,
+                eval_episodes=1, algos=("sac",))
+    envs = make_vector_env(task, 1, seed=3)
+    obs, _ = envs.reset(seed=3)
+    rb = sac.ReplayBuffer(20, envs.single_observation_space.shape, 1, np.float32)
+    for _ in range(12):
+        a = envs.action_space.sample()
+        nxt, r, term, trunc, info = envs.step(a)
+        rb.add(obs, a, real_next_obs(nxt, info, term | trunc), reward=r, terminated=term)
+        if trunc[0]:
+            assert not np.allclose(rb.next_obs[rb.pos - 1], nxt[0])
+            np.testing.assert_array_equal(rb.next_obs[rb.pos - 1], info["final_obs"][0])
+        obs = nxt
+    chain = [i for i in range(11) if (i + 1) % 5 != 0]
+    np.testing.assert_array_equal(rb.next_obs[chain], rb.obs[[i + 1 for i in chain]])
+    assert rb.cols["terminated"][:12].sum() == 0
+    envs.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# H-SAC's SIR draw from pi' ∝ pi * exp(beta * HP)
+# ---------------------------------------------------------------------------------------------
+
+def test_sir_selection_probabilities_are_softmax_of_beta_hp():
+    torch.manual_seed(0)
+    cand = torch.randn(6, 5, 2)
+    hp = torch.rand(6, 5) * 2 - 1
+    chosen, probs = sac.sir_select(cand, hp, beta=0.6)
+    torch.testing.assert_close(probs, torch.softmax(0.6 * hp, -1))
+    # every chosen action is one of its row's candidates
+    assert all(any(torch.equal(chosen[b], cand[b, k]) for k in range(5)) for b in range(6))
+
+
+def test_sir_approaches_tilted_distribution_as_k_grows():
+    """1-D toy: pi = N(0, 1), HP(a) = tanh(2a) in [-1, 1], beta = 1.5.  Over 40,000 independent
+    draws the Kolmogorov distance between the chosen actions and pi' ∝ pi exp(beta HP) is
+    < 0.02 with K = 64 (sampling noise alone is ~0.007 at 95%), and shrinks from K = 2 on; with
+    K = 1 the draw is pi itself, which is far (> 0.1) from pi'."""
+    beta, n = 1.5, 40_000
+    grid = torch.linspace(-6, 6, 24_001, dtype=torch.float64)
+    tilted = torch.exp(-0.5 * grid ** 2 + beta * torch.tanh(2 * grid))
+    cdf = torch.cumsum(tilted, 0)
+    cdf = cdf / cdf[-1]
+
+    def ks(k: int, seed: int) -> float:
+        g = torch.Generator().manual_seed(seed)
+        cand = torch.randn(n, k, 1, generator=g, dtype=torch.float64)
+        torch.manual_seed(seed + 1000)   # sir_select draws from the global stream: a seed unlike g's
+        chosen, _ = sac.sir_select(cand, torch.tanh(2 * cand[..., 0]), beta)
+        x = torch.sort(chosen[:, 0]).values
+        model = cdf[torch.searchsorted(grid, x).clamp(max=len(grid) - 1)]
+        emp = torch.arange(1, n + 1, dtype=torch.float64) / n
+        return float((emp - model).abs().max())
+
+    d1, d2, d8, d64 = ks(1, 0), ks(2, 1), ks(8, 2), ks(64, 3)
+    assert d1 > 0.1
+    assert d64 < 0.02
+    assert d1 > d2 > d8 > d64
+
+
+def test_candidate_advantage_is_centred_and_penalises_disagreement():
+    q1 = torch.tensor([[1.0, 2.0, 3.0]])
+    q2 = torch.tensor([[1.0, 4.0, 3.0]])
+    adv = sac.candidate_advantage(q1, q2, kappa=0.5)
+    qm = torch.tensor([[1.0, 3.0, 3.0]])
+    torch.testing.assert_close(adv, qm - qm.mean() - 0.5 * torch.tensor([[0.0, 2.0, 0.0]]))
+    # kappa = 0.5: Q_mean - 0.5 |Q1 - Q2| = min(Q1, Q2)
+    torch.testing.assert_close(adv + qm.mean(), torch.min(q1, q2))
+
+
+# ---------------------------------------------------------------------------------------------
+# whole runs: equivalence, determinism, CLI contracts, learning
+# ---------------------------------------------------------------------------------------------
+
+def test_hsac_with_hooks_off_reproduces_sac_and_runs_are_deterministic(tiny_runs):
+    base, again, off = tiny_runs["sac"], tiny_runs["sac_again"], tiny_runs["hsac_off"]
+    assert _evals(base) == _evals(again)
+    assert _evals(base) == _evals(off)
+    assert len(_evals(base)) == 4              # header + evaluations at 0, 200, 400
+    drop_sps = lambda line: line.split(",")[:3] + line.split(",")[4:]
+    with open(f"{base}/train.csv") as a, open(f"{off}/train.csv") as b:
+        assert [drop_sps(r) for r in a.read().splitlines()] == [drop_sps(r) for r in b.read().splitlines()]
+
+
+def test_hsac_prior_on_changes_behaviour_and_logs_sir(tiny_runs):
+    hsac = tiny_runs["hsac"]
+    assert _evals(tiny_runs["sac"]) != _evals(hsac)
+    with open(f"{hsac}/train.csv") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["sir_kl"] not in ("", "nan")]
+    # KL(softmax(beta HP) || uniform over K) lies in [0, log K]
+    assert rows and all(0.0 <= float(r["sir_kl"]) <= math.log(16) + 1e-9 for r in rows)
+    assert all(float(r["beta_t"]) == pytest.approx(0.6) for r in rows if int(r["step"]) <= 0.65 * 400)
+    cfg = json.load(open(f"{hsac}/config.json"))["args"]
+    assert cfg["beta0"] == 0.6 and cfg["lam"] == 0.5 and cfg["num_candidates"] == 16
+
+
+def test_sac_on_a_discrete_task_exits_2_with_a_clear_message(capsys):
+    with pytest.raises(SystemExit) as exc:
+        run.main(["--algo", "sac", "--env", "CartPole-v1", "--quiet"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--algo sac" in err and "continuous" in err and "discrete" in err
+
+
+def test_bad_argument_exits_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        run.main(["--algo", "h-sac", "--env", "Pendulum-v1", "--num-candidates", "0", "--quiet"])
+    assert exc.value.code == 2
+    assert "--num-candidates" in capsys.readouterr().err
+
+
+CONTINUOUS = ["Pendulum-v1", "BipedalWalker-v3", "LunarLanderContinuous-v2"]
+
+
+@pytest.mark.parametrize("algo", ["sac", "h-sac"])
+@pytest.mark.parametrize("env", sorted(set(CONTINUOUS) | {n for n, t in all_tasks().items() if "sac" in t.algos}))
+def test_cli_smoke_on_every_continuous_task(tmp_path, env, algo):
+    if env not in all_tasks():
+        pytest.skip(f"{env} is not registered yet (predicates/box2d.py)")
+    argv = ["--algo", algo, "--env", env, "--out", str(tmp_path), "--total-steps", "300",
+            "--learning-starts", "100", "--batch-size", "32", "--eval-every", "150", "--eval-episodes", "1",
+            "--no-early-stop", "--quiet"]
+    assert run.main(argv) == 0
+    folder = tmp_path / env.replace("/", "_") / algo / "seed0"
+    for name in ("config.json", "evals.csv", "train.csv", "summary.json"):
+        assert (folder / name).is_file(), name
+    summary = json.load(open(folder / "summary.json"))
+    assert summary["status"] == "finished" and summary["budget_used"] == 300
+    assert int(_evals(folder)[-1][0]) == 300                        # the last evaluation is at the budget
+
+
+def test_sac_learns_pendulum(tmp_path):
+    """A random policy scores about -1200 to -1500 on Pendulum-v1.  SAC with 1,000 warm-start steps,
+    batch 64 and 4,000 updates reaches about -125 (seed 0; seed 1: -309); we require > -600."""
+    argv = ["--algo", "sac", "--env", "Pendulum-v1", "--out", str(tmp_path), "--total-steps", "5000",
+            "--learning-starts", "1000", "--batch-size", "64", "--eval-every", "2500", "--eval-episodes", "5",
+            "--no-early-stop", "--quiet"]
+    assert run.main(argv) == 0
+    rows = _evals(tmp_path / "Pendulum-v1" / "sac" / "seed0")
+    first, final = float(rows[1][1]), float(rows[-1][1])
+    assert first < -1000 and final > -600, rows
