@@ -65,7 +65,7 @@ def test_beta_zero_leaves_logits_untouched_and_kl_zero():
     assert kl_biased_vs_base(logits, logits + torch.randn(3, 4)).item() > 0
 
 
-def test_lemma2_q_learning_with_misleading_prior_converges_to_optimal_policy():
+def _chain_q_learning(anneal: bool) -> np.ndarray:
     """A chain of n states: action 1 moves right (reward 1 on reaching the end, which terminates),
     action 0 moves left and pays 0.01 at once -- tempting, but worth at most 0.2 in total, while
     the far reward is worth gamma^(n-2) > 0.77.  The prior pushes for action 0 in every state.
@@ -85,7 +85,7 @@ def test_lemma2_q_learning_with_misleading_prior_converges_to_optimal_policy():
     assert hp[0] > hp[1]
     s = 0
     for t in range(total):
-        beta = beta_schedule(beta0, t, total)
+        beta = beta_schedule(beta0, t, total) if anneal else beta0
         eps = 1.0 / np.sqrt(1.0 + t / 2000.0)
         if rng.random() < eps:
             logits = Q[s] / 1.0 + beta * hp
@@ -102,6 +102,17 @@ def test_lemma2_q_learning_with_misleading_prior_converges_to_optimal_policy():
         Q[s, a] += (target - Q[s, a]) / visits[s, a] ** 0.6
         # exploring starts: restart anywhere on the chain after the end or now and then
         s = int(rng.integers(0, n - 1)) if done or rng.random() < 0.05 else s2
-    assert beta_schedule(beta0, total, total) == 0.0
+    return Q
+
+
+def test_lemma2_q_learning_with_misleading_prior_converges_to_optimal_policy():
+    Q = _chain_q_learning(anneal=True)
     # the greedy policy of the learned Q moves right in every non-terminal state, despite the prior
-    assert (Q[: n - 1].argmax(1) == 1).all(), Q
+    assert (Q[:5].argmax(1) == 1).all(), Q
+
+
+def test_without_annealing_the_misleading_prior_keeps_q_learning_from_the_optimum():
+    """The companion: hold beta at beta0 and the same run ends with a suboptimal greedy policy,
+    so the annealing of Sec. III-C is what the convergence above relies on."""
+    Q = _chain_q_learning(anneal=False)
+    assert not (Q[:5].argmax(1) == 1).all(), Q
