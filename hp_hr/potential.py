@@ -170,7 +170,7 @@ def next_potential(info: dict, terminated: np.ndarray, truncated: np.ndarray) ->
 
 def shaped_reward(reward: np.ndarray, phi_s: np.ndarray, phi_next: np.ndarray, gamma: float,
                   lam: float) -> np.ndarray:
-    """r' = r + lambda * (gamma * Phi(s') - Phi(s))   (Sec. III-B; Alg. 1 l.6, Alg. 2 l.6).
+    """r' = r + lambda * (gamma * Phi(s') - Phi(s))   (Sec. III-B; Alg. 1 l.8, Alg. 2 l.6).
 
     ``phi_next`` must already be 0 where the episode terminated (see ``next_potential``).
     With ``lam == 0`` the reward is returned unchanged, bit for bit.
