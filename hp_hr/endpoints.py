@@ -118,14 +118,15 @@ def load_run(folder: str | Path) -> RunRecord:
 
 
 def discover(root: str | Path) -> tuple[list[RunRecord], list[str]]:
-    """Every run folder under ``root`` (any depth of ``<task>/<method>/seed<k>``).
+    """Every run folder ``<root>/<task>/<method>/seed<k>`` (the layout of hp_hr/runlog.py).
 
     Returns the readable runs and one line per folder left out, saying why.
     """
     root = Path(root)
     runs, skipped = [], []
     marks = ("config.json", "summary.json", "evals.csv")
-    folders = sorted(p for p in root.rglob("seed*") if p.is_dir() and any((p / m).exists() for m in marks))
+    # exactly <root>/<task>/<method>/seed<k>: deeper folders (e.g. <root>/tune/...) are other grids
+    folders = sorted(p for p in root.glob("*/*/seed*") if p.is_dir() and any((p / m).exists() for m in marks))
     for folder in folders:
         try:
             runs.append(load_run(folder))

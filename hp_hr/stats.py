@@ -7,8 +7,9 @@ Everything a well-kept library offers is taken from ``scipy.stats``: the bootstr
 stability (``permutation_test``), the trimmed mean behind the IQM (``trim_mean``) and the
 Mann–Whitney U statistic behind the probability of improvement (``mannwhitneyu``).  Written here:
 Hedges' g (a formula), Holm's step-down adjustment (scipy's ``false_discovery_control`` does
-Benjamini–Hochberg/Yekutieli, not Holm), and the bootstrap *stratified by task* of the IQM
-(scipy's bootstrap has no strata).
+Benjamini–Hochberg/Yekutieli, not Holm), the bootstrap *stratified by task* of the IQM (scipy's
+bootstrap has no strata), and the percentile bootstrap of Hedges' g, which drops the resamples
+where both samples came out constant (g undefined) -- scipy's would return NaN for the interval.
 
 Sign conventions: ``hedges_g(base, h)`` is positive when the H-variant's mean is larger.  Whether
 larger is better depends on the endpoint (fewer steps to 80% is better); the report's percentage

@@ -3,6 +3,7 @@ import importlib.util
 import json
 import sys
 
+import numpy as np
 import pytest
 
 import run
@@ -104,3 +105,20 @@ def test_own_predicates_from_a_file_swap_in():
                      ("examples/my_predicates.py:np", "not a PredicateSet")):
         with pytest.raises(UsageError, match=msg):
             resolve_task(CommonArgs(predicates=bad), get_task("CartPole-v1"))
+
+
+def test_corrupt_inverts_a_seeded_subset_and_is_recorded():
+    from hp_hr.cli import resolve_task
+    clean = get_task("CartPole-v1")
+    task = resolve_task(CommonArgs(env="CartPole-v1", corrupt=0.25, seed=7), clean)
+    assert "corrupted (inverted) predicates:" in task.note
+    e_clean, e_bad = clean.make_env(), task.make_env()
+    _, i_clean = e_clean.reset(seed=0)
+    _, i_bad = e_bad.reset(seed=0)
+    changed = np.isclose(i_bad["psi"], 1.0 - i_clean["psi"]) & ~np.isclose(i_bad["psi"], i_clean["psi"])
+    assert changed.sum() == 1
+    for bad in (1.5, -0.1):
+        with pytest.raises(UsageError, match="--corrupt"):
+            resolve_task(CommonArgs(env="CartPole-v1", corrupt=bad), clean)
+    with pytest.raises(UsageError, match="no predicates"):
+        resolve_task(CommonArgs(env="Acrobot-v1", corrupt=0.25), get_task("Acrobot-v1"))

@@ -1,0 +1,345 @@
+"""The grid runner on a fake algorithm command (a tiny script that writes a run folder in the format
+of hp_hr/runlog.py), the protocol and ablation expansions, and one real tiny grid through run.py."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from hp_hr import grid
+from hp_hr.cli import UsageError
+from hp_hr.seeding import PAPER_SEEDS
+
+REPO = Path(__file__).resolve().parents[1]
+
+FAKE = textwrap.dedent('''
+    """A stand-in for run.py: writes config.json, evals.csv and summary.json like hp_hr/runlog.py.
+    Crashes when the seed is listed in $FAKE_CRASH_SEEDS; appends its call to <out>/calls.log."""
+    import argparse, json, os, sys
+    from pathlib import Path
+    p = argparse.ArgumentParser()
+    for f in ("--algo", "--env", "--out", "--tag"):
+        p.add_argument(f, default="")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--total-steps", type=int, default=100)
+    p.add_argument("--beta0", type=float, default=None)
+    p.add_argument("--lam", type=float, default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--fresh", action="store_true")
+    a, _ = p.parse_known_args()
+    with open(Path(a.out) / "calls.log", "a") as fh:
+        fh.write(f"{a.env} {a.algo} {a.tag} {a.seed} fresh={a.fresh}\\n")
+    d = Path(a.out) / a.env / (a.algo + ("+" + a.tag if a.tag else "")) / f"seed{a.seed}"
+    d.mkdir(parents=True, exist_ok=True)
+    args = {"algo": a.algo, "env": a.env, "seed": a.seed, "tag": a.tag, "total_steps": a.total_steps,
+            "beta0": a.beta0 if a.beta0 is not None else (0.6 if a.algo.startswith("h-") else 0.0),
+            "lam": a.lam if a.lam is not None else (0.5 if a.algo.startswith("h-") else 0.0),
+            "quiet": a.quiet, "fresh": a.fresh}
+    (d / "config.json").write_text(json.dumps({"args": args, "task": {"name": a.env, "domain": "classic"}}))
+    if str(a.seed) == os.environ.get("FAKE_KILL_GRID_SEED") and a.algo == "h-ppo":
+        import signal
+        os.kill(os.getppid(), signal.SIGKILL)     # the grid process itself dies, mid-grid
+        sys.exit(9)
+    if str(a.seed) in os.environ.get("FAKE_CRASH_SEEDS", "").split(","):
+        print("Traceback (most recent call last):\\nRuntimeError: fake crash on purpose", file=sys.stderr)
+        sys.exit(3)
+    speed = 2.0 if a.algo.startswith("h-") else 1.0
+    n = 11
+    with open(d / "evals.csv", "w") as fh:
+        fh.write("step,return_mean,return_std,episodes,beta,wall_s\\n")
+        for i in range(n):
+            step = a.total_steps * i // (n - 1)
+            fh.write(f"{step},{min(1.0, speed * i / (n - 1)) + 0.01 * (a.seed % 5)},0.0,1,0.0,0.1\\n")
+    (d / "summary.json").write_text(json.dumps({"status": "finished", "final_score": 1.0, "budget": a.total_steps,
+        "budget_used": a.total_steps, "early_stopped": False, "wall_s": 0.1, "evaluations": n,
+        "algo": a.algo, "task": a.env, "seed": a.seed}))
+''')
+
+
+@pytest.fixture()
+def fake(tmp_path):
+    path = tmp_path / "fake_run.py"
+    path.write_text(FAKE)
+    return path
+
+
+def calls(out: Path) -> list[str]:
+    f = out / "calls.log"
+    return f.read_text().splitlines() if f.exists() else []
+
+
+def grid_main(fake, out, *extra):
+    return grid.main(["--algo", "ppo,h-ppo", "--env", "TaskA,TaskB", "--seeds", "0,7,13", "--workers", "2",
+                      "--out", str(out), "--entry", str(fake), "--total-steps", "100", *extra])
+
+
+def test_grid_runs_every_job_once_and_resumes(fake, tmp_path):
+    out = tmp_path / "runs"
+    out.mkdir()
+    assert grid_main(fake, out) == 0
+    first = calls(out)
+    assert len(first) == 2 * 2 * 3 and len(set(first)) == 12
+    for task in ("TaskA", "TaskB"):
+        for algo in ("ppo", "h-ppo"):
+            for s in (0, 7, 13):
+                assert (out / task / algo / f"seed{s}" / "summary.json").exists()
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["counts"] == {"finished": 12, "skipped": 0, "failed": 0}
+    assert {"versions", "git_commit", "machine", "command", "seeds"} <= set(manifest)
+    assert manifest["seeds"] == [0, 7, 13]
+    # the second invocation skips everything and starts nothing
+    assert grid_main(fake, out) == 0
+    assert calls(out) == first
+    assert json.loads((out / "manifest.json").read_text())["counts"]["skipped"] == 12
+
+
+def test_killed_grid_finishes_what_is_missing_and_duplicates_nothing(fake, tmp_path, monkeypatch):
+    out = tmp_path / "runs"
+    out.mkdir()
+    monkeypatch.setenv("FAKE_CRASH_SEEDS", "7")       # the seed-7 runs die midway (config.json, no summary)
+    assert grid_main(fake, out) == 1
+    assert len(calls(out)) == 12
+    assert not (out / "TaskA" / "ppo" / "seed7" / "summary.json").exists()
+    assert (out / "TaskA" / "ppo" / "seed7" / "config.json").exists()
+    manifest = json.loads((out / "manifest.json").read_text())
+    failed = [r for r in manifest["runs"] if r["status"] == "failed"]
+    assert len(failed) == 4 and all("fake crash on purpose" in r["error"] for r in failed)
+    assert all(Path(r["log"]).exists() for r in failed)
+    # a run folder left half-written by a kill (no summary.json) is run again too
+    monkeypatch.delenv("FAKE_CRASH_SEEDS")
+    (out / "TaskB" / "h-ppo" / "seed0" / "summary.json").unlink()
+    assert grid_main(fake, out) == 0
+    again = calls(out)[12:]
+    assert sorted(again) == sorted({"TaskA ppo  7 fresh=False", "TaskA h-ppo  7 fresh=False", "TaskB ppo  7 fresh=False",
+                                    "TaskB h-ppo  7 fresh=False", "TaskB h-ppo  0 fresh=False"})
+    runs = list(out.glob("*/*/seed*/summary.json"))
+    assert len(runs) == 12
+
+
+def test_grid_process_killed_midway_then_restarted(fake, tmp_path):
+    out = tmp_path / "runs"
+    out.mkdir()
+    code = ("import sys; from hp_hr import grid; sys.exit(grid.main(sys.argv[1:]))")
+    args = [sys.executable, "-c", code, "--algo", "ppo,h-ppo", "--env", "T", "--seeds", "0,7,13", "--workers", "1",
+            "--out", str(out), "--entry", str(fake)]
+    env = {**__import__("os").environ, "FAKE_KILL_GRID_SEED": "7"}
+    killed = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert killed.returncode == -9
+    # ppo 0, 7, 13 and h-ppo 0 finished; h-ppo 7 was killed with the grid; h-ppo 13 never started
+    assert len(list(out.glob("T/*/seed*/summary.json"))) == 4
+    assert (out / "T" / "h-ppo" / "seed7" / "config.json").exists()
+    env.pop("FAKE_KILL_GRID_SEED")
+    again = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "4 already finished, 2 to run" in again.stdout
+    assert len(list(out.glob("T/*/seed*/summary.json"))) == 6
+    done = [c for c in calls(out) if c.startswith("T h-ppo") or c.startswith("T ppo")]
+    assert sorted(done) == sorted([f"T ppo  {s} fresh=False" for s in (0, 7, 13)]
+                                  + [f"T h-ppo  {s} fresh=False" for s in (0, 7, 7, 13)])   # only h-ppo 7 twice
+
+
+def test_changed_config_is_run_again_fresh(fake, tmp_path):
+    out = tmp_path / "runs"
+    out.mkdir()
+    args = ["--algo", "ppo", "--env", "T", "--seeds", "0", "--out", str(out), "--entry", str(fake), "--workers", "1"]
+    assert grid.main(args + ["--total-steps", "100"]) == 0
+    assert grid.main(args + ["--total-steps", "100"]) == 0
+    assert len(calls(out)) == 1
+    assert grid.main(args + ["--total-steps", "200"]) == 0
+    assert calls(out)[-1] == "T ppo  0 fresh=True"
+    cfg = json.loads((out / "T" / "ppo" / "seed0" / "config.json").read_text())
+    assert cfg["args"]["total_steps"] == 200
+
+
+def test_crashing_run_is_reported_and_others_finish(fake, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "runs"
+    out.mkdir()
+    monkeypatch.setenv("FAKE_CRASH_SEEDS", "13")
+    rc = grid.main(["--algo", "ppo,h-ppo", "--env", "T", "--seeds", "0,13", "--out", str(out), "--entry", str(fake),
+                    "--workers", "2"])
+    text = capsys.readouterr().out
+    assert rc == 1
+    assert "FAILED ppo T seed 13" in text and "fake crash on purpose" in text
+    assert (out / "T" / "ppo" / "seed0" / "summary.json").exists()
+    assert (out / "T" / "h-ppo" / "seed0" / "summary.json").exists()
+
+
+def test_flag_values_and_same():
+    v = grid.flag_values(["--total-steps", "100", "--no-early-stop", "--beta0=0.25", "--eta", "-1", "--early-x"])
+    assert v == {"total_steps": "100", "early_stop": False, "beta0": "0.25", "eta": "-1", "early_x": True}
+    assert grid._same("100", 100) and grid._same("0.25", 0.25) and not grid._same(False, 0)
+    assert grid._same("cpu", "cpu") and not grid._same("1e-4", 0.001)
+
+
+def test_ablation_and_seed_expansion():
+    assert grid.parse_seeds("paper") == tuple(PAPER_SEEDS)
+    assert grid.parse_seeds("0,7") == (0, 7)
+    with pytest.raises(UsageError, match="--seeds"):
+        grid.parse_seeds("a,b")
+    jobs = grid.expand(["ppo", "h-ppo"], ["T"], [0], ("--total-steps", "10"),
+                       ["hp-only", "hr-only", "none", "beta-grid", "lambda-grid", "drops", "stress"])
+    tags = {j.method: j.flags for j in jobs}
+    assert tags["h-ppo+hp-only"][-2:] == ("--lam", "0")
+    assert tags["h-ppo+hr-only"][-2:] == ("--beta0", "0")
+    assert tags["h-ppo+none"][-4:] == ("--beta0", "0", "--lam", "0")
+    assert {m for m in tags if "+beta" in m} == {f"h-ppo+beta{b}" for b in ("0.25", "0.5", "0.75", "1")}
+    assert {m for m in tags if "+lam" in m} == {f"h-ppo+lam{b}" for b in ("0.25", "0.5", "0.75", "1")}
+    assert tags["h-ppo+drop-dana"][-2:] == ("--drop", "dana")
+    assert tags["h-ppo+corrupt25"][-2:] == ("--corrupt", "0.25")
+    assert not any(m.startswith("ppo+") for m in tags)           # base algorithms have no ablations
+    assert len(jobs) == 2 + 3 + 4 + 4 + 4 + 1
+    with pytest.raises(UsageError, match="--ablation"):
+        grid.main(["--algo", "ppo,h-ppo", "--env", "T", "--ablation", "nope"])
+
+
+def test_bad_grid_input():
+    with pytest.raises(UsageError, match="--seed"):
+        grid.main(["--algo", "ppo,h-ppo", "--env", "T", "--seed", "3"])
+    with pytest.raises(UsageError, match="--env"):
+        grid.main(["--algo", "ppo,h-ppo"])
+    with pytest.raises(UsageError, match="--workers"):
+        grid.main(["--algo", "ppo,h-ppo", "--env", "T", "--workers", "0"])
+
+
+def test_paper_protocol_expansion(capsys):
+    from predicates import registry
+    jobs, _ = grid.protocol_jobs("paper", None, ())
+    tasks = registry.paper_task_names()
+    assert {j.task for j in jobs} == set(tasks)
+    assert {j.seed for j in jobs} == set(PAPER_SEEDS)
+    for t in tasks:
+        pairs = registry.get_task(t).paper_pairs
+        methods = {j.algo for j in jobs if j.task == t}
+        assert {m for p in pairs for m in p} <= methods
+        if any(b == "ppo" for b, _ in pairs):
+            assert {"pbrs-ppo", "rnd-ppo"} <= methods
+    assert all("--early-stop" in j.flags and "--total-steps" not in j.flags for j in jobs)
+    assert len(jobs) == len({(j.task, j.method, j.seed) for j in jobs})
+    # the dry run prints one run.py command per job
+    assert grid.main(["--protocol", "paper", "--env", tasks[0], "--dry-run"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len([ln for ln in lines if "run.py" in ln]) == len([j for j in jobs if j.task == tasks[0]])
+
+
+def test_quick_protocol_expansion():
+    jobs, notes = grid.protocol_jobs("quick", None, ())
+    assert {j.seed for j in jobs} == set(grid.QUICK_SEEDS)
+    assert all("--total-steps" in j.flags and "--no-early-stop" in j.flags for j in jobs)
+    assert {"ppo", "h-ppo"} <= {j.algo for j in jobs if j.task == "CartPole-v1"}
+
+
+def test_ray_backend_missing_gives_the_pip_line(fake, tmp_path, monkeypatch):
+    if importlib.util.find_spec("ray") is not None:
+        pytest.skip("ray is installed; see test_ray_backend_runs_two_tiny_runs")
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(UsageError, match=r"pip install ray=="):
+        grid.main(["--algo", "ppo,h-ppo", "--env", "T", "--out", str(tmp_path), "--entry", str(fake), "--backend", "ray"])
+
+
+def test_ray_backend_runs_two_tiny_runs(fake, tmp_path):
+    pytest.importorskip("ray", reason="ray is not installed (pip install " + grid.RAY_PIN + ")")
+    out = tmp_path / "runs"
+    out.mkdir()
+    assert grid.main(["--algo", "ppo,h-ppo", "--env", "T", "--seeds", "0", "--out", str(out), "--entry", str(fake),
+                      "--backend", "ray", "--workers", "2"]) == 0
+    assert len(list(out.glob("*/*/seed*/summary.json"))) == 2
+
+
+def test_tuning_selects_by_median_steps_reduction(fake, tmp_path):
+    out = tmp_path / "runs"
+    (out / "tune").mkdir(parents=True)
+    assert grid.main(["--algo", "h-ppo", "--env", "T", "--tune", "--out", str(out), "--entry", str(fake),
+                      "--workers", "2", "--total-steps", "100", "--tune-base", "beta0=0;lam=0"]) == 0
+    rec = json.loads((out / "tune" / "tuning.json").read_text())
+    (choice,) = rec["choices"]
+    assert choice["seeds"] == list(grid.TUNE_SEEDS) and not set(grid.TUNE_SEEDS) & set(PAPER_SEEDS)
+    assert len(choice["candidates"]) == 16
+    best = max(c["reduction_pct"] for c in choice["candidates"])
+    assert choice["chosen"]["reduction_pct"] == best > 0
+    # the baseline's own knobs went through the same seeds and budget; its defaults were a candidate
+    (base,) = rec["baseline_choices"]
+    assert base["algo"] == "ppo" and [c["candidate"] for c in base["candidates"]] == ["ppo", "ppo+tune-beta00-lam0"]
+    assert base["seeds"] == list(grid.TUNE_SEEDS)
+    with pytest.raises(UsageError, match="--tune-base"):
+        grid.parse_knobs("lr")
+
+
+def test_real_tiny_grid_through_run_py(tmp_path):
+    if importlib.util.find_spec("algorithms.ppo") is None:
+        pytest.skip("algorithms/ppo.py is not written yet")
+    out = tmp_path / "runs"
+    cmd = [sys.executable, "run.py", "--algo", "ppo,h-ppo", "--env", "CartPole-v1", "--seeds", "0", "--workers", "2",
+           "--total-steps", "256", "--steps-per-update", "128", "--eval-every", "128", "--eval-episodes", "1",
+           "--out", str(out)]
+    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert len(list(out.glob("CartPole-v1/*/seed0/summary.json"))) == 2
+    res2 = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert res2.returncode == 0 and "2 already finished, 0 to run" in res2.stdout
+    rep = subprocess.run([sys.executable, "run.py", "--report", str(out)], cwd=REPO, capture_output=True, text=True,
+                         timeout=300)
+    assert rep.returncode == 0, rep.stderr
+    assert (out / "report" / "per_run.csv").exists() and (out / "report" / "overhead.md").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# The stress test's corruption (hp_hr/corrupt.py, Sec. VIII-A)
+# --------------------------------------------------------------------------------------------
+
+def test_corrupt_predicates_inverts_a_seeded_subset():
+    import numpy as np
+
+    from hp_hr.corrupt import CorruptedPredicates, corrupt_predicates, n_corrupted
+    from hp_hr.potential import PredicateSet
+
+    class Four(PredicateSet):
+        names = ("a", "b", "c", "d")
+        has_lookahead = True
+
+        def psi(self, env, obs, info):
+            return np.array([0.1, 0.2, 0.3, 0.4])
+
+        def violation(self, env, obs, info, action):
+            return True
+
+        def lookahead(self, env):
+            return {"reward": np.zeros(2), "psi_next": np.array([[0.1, 0.2, 0.3, 0.4]] * 2), "violation": np.ones(2, bool)}
+
+    assert [n_corrupted(j, 0.25) for j in (0, 1, 2, 4, 8, 10)] == [0, 1, 1, 1, 2, 3]
+    make = corrupt_predicates(Four, 0.25, seed=7)
+    p1, p2 = make(), make()
+    assert p1.corrupted == p2.corrupted and len(p1.corrupted) == 1        # same subset for every env
+    j = Four.names.index(p1.corrupted[0])
+    psi = p1.psi(None, None, {})
+    expect = np.array([0.1, 0.2, 0.3, 0.4])
+    expect[j] = 1 - expect[j]
+    np.testing.assert_allclose(psi, expect)
+    np.testing.assert_allclose(p1.lookahead(None)["psi_next"], [expect, expect])
+    assert p1.violation(None, None, {}, 0) is True                           # safety predicates untouched
+    picks = {CorruptedPredicates(Four(), 0.25, s).corrupted for s in range(20)}
+    assert len(picks) > 1                                                    # the seed chooses
+    assert CorruptedPredicates(Four(), 0.0, 0).corrupted == ()
+    with pytest.raises(ValueError, match="--corrupt"):
+        corrupt_predicates(Four, 1.5, 0)
+
+
+def test_corrupted_cartpole_potential_through_the_wrapper():
+    import numpy as np
+
+    from hp_hr.corrupt import corrupt_predicates
+    from predicates.registry import get_task
+
+    task = get_task("CartPole-v1")
+    clean = task.make_env()
+    bad = task.make_env()
+    bad = type(bad)(bad.env, corrupt_predicates(task.predicates, 0.25, seed=0)(), None)
+    _, info_c = clean.reset(seed=3)
+    _, info_b = bad.reset(seed=3)
+    flipped = np.isclose(info_b["psi"], 1 - info_c["psi"])
+    assert flipped.sum() == 1 and np.isclose(info_b["psi"][~flipped], info_c["psi"][~flipped]).all()
+    assert 0.0 <= info_b["phi"] <= 1.0
