@@ -125,7 +125,10 @@ def main(argv: list[str] | None = None) -> int:
             module.validate(args, task)
     except (TaskError, UsageError) as exc:
         usage_exit(str(exc))
-    summary = module.train(args, task)
+    try:
+        summary = module.train(args, task)
+    except UsageError as exc:          # refused at start (e.g. a resume with other settings)
+        usage_exit(str(exc))
     folder = summary.get("run_dir", "")
     print(f"{args.algo} on {task.name}, seed {args.seed}: final score {summary['final_score']} "
           f"after {summary['budget_used']} steps ({summary['wall_s']:.1f} s); run folder: {folder}")

@@ -3,22 +3,22 @@
     python run.py --algo h-dqn --env Pong-RAM                     # beta0 = 0.6, lambda = 0.5
     python run.py --algo dqn   --env Pong-RAM                     # the same file, beta0 = lambda = 0
 
-The pseudocode this file follows (paper Alg. 1; "l.N" in the comments below counts its lines from
-the ``for episode`` line = l.1):
+The pseudocode this file follows (paper Alg. 1; "l.N" in the comments below counts its lines with
+the Input line as l.1 and comment lines unnumbered, as everywhere in this project):
 
-    l.1   for episode = 1..E:
-    l.2     s <- env.reset()
-    l.3     while not terminal:
-    l.4       # heuristic-biased selection
+    l.2   for episode = 1..E:
+    l.3     s <- env.reset()
+    l.4     while not terminal:
+              # heuristic-biased selection
     l.5       if rand() < eps: sample a ~ exp{Q(s,.)/tau + beta_t HP(s,.)}
     l.6       else:            a <- argmax_a [Q(s,a) + beta_t HP(s,a)]
     l.7       s', r, done <- env.step(a)
     l.8       r' <- r + lambda (gamma Phi(s') - Phi(s))              # potential-based shaping
     l.9       store (s, a, r', s', done) in D;  s <- s'
-    l.10      # TD update
-    l.11      sample B from D;  y <- r' + gamma (1 - done) max_a' Qbar(s', a')
-    l.12      theta <- theta - alpha grad (Q(s,a) - y)^2
-    l.13      periodically: Qbar <- Q
+              # TD update
+    l.10      sample B from D;  y <- r' + gamma (1 - done) max_a' Qbar(s', a')
+    l.11      theta <- theta - alpha grad (Q(s,a) - y)^2
+    l.12      periodically: Qbar <- Q
 
 ``dqn`` is this file with beta0 = 0 and lambda = 0: its exploratory branch (l.5) is then a
 Boltzmann draw from softmax(Q/tau), not a uniform random action, and the shaping term vanishes.
@@ -27,9 +27,9 @@ numbers and writes the same evals.csv as ``dqn`` (tests/test_dqn.py).
 
 Readings of the places where Alg. 1 is loose (README, "Deviations and readings"):
 
-* ``done`` in l.9/l.11 is gymnasium's ``terminated``; at a time limit (``truncated``) the target
+* ``done`` in l.9/l.10 is gymnasium's ``terminated``; at a time limit (``truncated``) the target
   bootstraps from the *real* final observation (DESIGN.md §2).
-* l.12: Huber loss (smooth L1, delta 1) and gradient-norm clip 10 (Sec. IV-D), Adam with L2 weight
+* l.11: Huber loss (smooth L1, delta 1) and gradient-norm clip 10 (Sec. IV-D), Adam with L2 weight
   decay 1e-5 (torch's coupled ``weight_decay``).
 * Not in Alg. 1: warm-start (no update before 5e3 steps), one update every 4 agent steps (the paper
   gives no train frequency; 4 is Mnih et al. 2015's value), the target copy every 10,000 agent steps,
@@ -52,11 +52,26 @@ holds the next episode's first observation: a terminated transition never reads 
 and a truncated one reads its real final observation from a small side table that only holds the
 truncated transitions still in the buffer.  On Pong-RAM that is about 70 MB for 5e5 transitions
 (bench/dqn_replay_memory.py prints the measured peak).
+
+Not in Alg. 1, but needed for runs of hours (docs/dqn.md, "Reliability"):
+
+* a checkpoint every ``--checkpoint-every`` agent steps and on SIGTERM/SIGINT, taken at the top of
+  the loop (after that step's evaluation): networks, Adam, the replay's filled part, the hook's
+  normaliser and memory, every random generator, the pickled envs with the current observation,
+  the log state and the audit trail's length.  The same command continues the run bit for bit
+  where the envs can be restored (classic control, MiniGrid, Sokoban); ALE, Box2D and procgen envs
+  cannot (hp_hr/checkpoint.py), so they start new episodes on resume and the run goes on;
+* the non-finite guard: the loss and the gradient norm of every update, the parameters at every
+  evaluation and checkpoint; a failure stops the run with summary.json status "failed";
+* the audit trail of Sec. III-D (``audit.jsonl``): sampled decisions of sub-env 0 (the exploratory
+  branch's softmax(Q/tau) against softmax(Q/tau + beta_t HP)) and shaped rewards, no random draws.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import signal
+import sys
+from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -65,11 +80,15 @@ import torch.nn as nn
 import torch.nn.functional as F
 from gymnasium import spaces
 
+from hp_hr.audit import AuditLog
+from hp_hr.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_output_dir, check_parameters,
+                              env_state, load_checkpoint, rng_state, save_checkpoint, set_env_state,
+                              set_rng_state)
 from hp_hr.cli import CommonArgs, UsageError, arg
 from hp_hr.envs import make_vector_env, real_next_obs
 from hp_hr.hooks import PriorHook
 from hp_hr.networks import encoder, layer_init
-from hp_hr.potential import final_info_field, next_potential, shaped_reward, vector_phi
+from hp_hr.potential import PredicateWrapper, final_info_field, next_potential, shaped_reward, vector_phi
 from hp_hr.prior import kl_biased_vs_base
 from hp_hr.runlog import Run
 from hp_hr.schedules import beta_schedule, epsilon_schedule, tau_schedule
@@ -136,6 +155,8 @@ class ReplayBuffer:
     ``extras`` names per-transition float fields kept only for the HP hook's memory updates.
     """
 
+    FIELDS = ("obs", "actions", "rewards", "terminated", "truncated")
+
     def __init__(self, capacity: int, num_envs: int, obs_space: spaces.Box, extras: tuple[str, ...] = ()):
         self.rows = max(2, math.ceil(capacity / num_envs))
         self.n = num_envs
@@ -189,9 +210,25 @@ class ReplayBuffer:
                      terminated=self.terminated[rows, envs].astype(np.float32),
                      extras={k: v[rows, envs] for k, v in self.extras.items()})
 
+    def state_dict(self) -> dict:
+        """For a checkpoint: the filled rows only (a young run's checkpoint stays small)."""
+        k = self.rows if self.full else self.pos
+        return {"rows": self.rows, "n": self.n, "pos": self.pos, "full": self.full,
+                "fields": {f: getattr(self, f)[:k] for f in self.FIELDS},
+                "extras": {f: v[:k] for f, v in self.extras.items()}, "final_obs": dict(self.final_obs)}
+
+    def load_state_dict(self, d: dict) -> None:
+        if (d["rows"], d["n"], set(d["extras"])) != (self.rows, self.n, set(self.extras)):
+            raise ValueError("the checkpoint's replay buffer has another shape; were --buffer-size or --num-envs changed?")
+        for f, v in d["fields"].items():
+            getattr(self, f)[:len(v)] = v
+        for f, v in d["extras"].items():
+            self.extras[f][:len(v)] = v
+        self.final_obs, self.pos, self.full = dict(d["final_obs"]), d["pos"], d["full"]
+
 
 # =============================================================================================
-# Alg. 1 l.5-6 (selection) and l.11 (target) as functions, so that tests can check them directly
+# Alg. 1 l.5-6 (selection) and l.10 (target) as functions, so that tests can check them directly
 # =============================================================================================
 
 def exploration_logits(q: torch.Tensor, hp: torch.Tensor | None, beta: float, tau: float) -> torch.Tensor:
@@ -217,7 +254,7 @@ def select_actions(q: torch.Tensor, hp: torch.Tensor | None, beta: float, eps: f
 
 
 def td_target(rewards: torch.Tensor, terminated: torch.Tensor, next_q: torch.Tensor, gamma: float) -> torch.Tensor:
-    """Alg. 1 l.11: y = r' + gamma (1 - terminated) max_a' Qbar(s', a'); ``next_q`` is Qbar at the
+    """Alg. 1 l.10: y = r' + gamma (1 - terminated) max_a' Qbar(s', a'); ``next_q`` is Qbar at the
     real s' (the final observation where the episode was truncated)."""
     return rewards + gamma * (1.0 - terminated) * next_q.max(dim=1).values
 
@@ -242,15 +279,44 @@ def validate(args: Args, task: Task) -> None:
         raise UsageError(f"--tau-start/--tau-end: the Boltzmann temperature must be > 0, got {args.tau_start}, {args.tau_end}")
     if not 0 <= args.gamma <= 1:
         raise UsageError(f"--gamma: expected a discount in [0, 1], got {args.gamma}")
+    # fail now, not hours later, when --out cannot hold this configuration's checkpoints
+    env = task.make_env(train=True, alpha=args.alpha_v)
+    try:
+        needed = disk_bytes_needed(args, env.observation_space, int(env.action_space.n), task.network)
+    finally:
+        env.close()
+    try:
+        check_output_dir(args.out, needed)
+    except OSError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def disk_bytes_needed(args: Args, obs_space: spaces.Box, n_actions: int, kind: str) -> int:
+    """An upper estimate of what this run writes: two checkpoints at a time (the atomic replacement
+    keeps the old one until the new one is complete), each holding the filled replay, Q, Qbar and
+    Adam's two moments, and the hashed memory; plus the logs and the audit trail."""
+    per_transition = int(np.prod(obs_space.shape)) * np.dtype(obs_space.dtype).itemsize + 4 + 4 + 1 + 1
+    per_transition += 4 * 4 if args.beta0 > 0 else 0                # extras kept for the HP memory
+    replay = per_transition * min(args.buffer_size + args.num_envs, args.total_steps + args.num_envs)
+    n_params = sum(p.numel() for p in QNetwork(obs_space, n_actions, kind).parameters())
+    memory = 6 * 2 ** 18 * 8 if args.beta0 > 0 else 0               # HashedMemory's table (hp_hr/memory.py)
+    checkpoint = replay + 4 * 4 * n_params + memory
+    logs = 8 * 2 ** 20 + 2 * 400 * args.audit_records
+    return (2 * checkpoint if args.checkpoint_every > 0 else 0) + logs
 
 
 # =============================================================================================
 # Training
 # =============================================================================================
 
+# Arguments that may differ between an interrupted run and its continuation
+RESUME_MAY_CHANGE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "out", "audit_records")
+CHECKPOINT_FORMAT = 1
+
+
 def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
-    """Train one run; returns the run's summary (with ``run_dir``).  ``inspect``, when given (tests),
-    receives the replay buffer, the network and the hook at the end."""
+    """Train one run (or continue an interrupted one); returns the run's summary (with ``run_dir``).
+    ``inspect``, when given (tests), receives the replay buffer, the network and the hook at the end."""
     # ---- not in Alg. 1: seeding, envs, run folder ------------------------------------------
     rng = seed_everything(args.seed)                             # action-selection draws
     rng_replay = np.random.default_rng(args.seed + 1)            # replay sampling draws
@@ -282,93 +348,194 @@ def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
             return q_net(to_t(o)).argmax(dim=1).cpu().numpy()
 
     run = Run(args, task, metrics=("td_loss", "q_mean", "epsilon", "tau", "beta", "kl_prior", "audit_err"))
-    run.start()
-    # Alg. 1 l.2: s <- env.reset()  (vector env: later resets happen inside step, SAME_STEP mode)
-    obs, info = envs.reset(seed=args.seed)
-    phi_s = vector_phi(info, N)                                  # Phi(s) of the current observation
+
+    # ---- not in Alg. 1: the audit trail of Sec. III-D (decisions of sub-env 0, shaped rewards) ----
+    first = envs.envs[0]
+    action_names = (list(first.unwrapped.get_action_meanings()) if hasattr(first.unwrapped, "get_action_meanings")
+                    else [str(a) for a in range(n_act)])
+    audit = AuditLog(run.dir, args.total_steps, hook.prior if use_hp else None, action_names, task.predicate_names,
+                     first.alpha if isinstance(first, PredicateWrapper) else (), args.gamma, args.lam,
+                     max_records=args.audit_records, enabled=args.audit and (use_hp or args.lam != 0),
+                     resume=run.resuming)
     global_step, loss_v, q_mean = 0, float("nan"), float("nan")
     next_log = args.log_every
+    next_ckpt = args.checkpoint_every
 
-    # Alg. 1 l.1/l.3: episodes run inside the vector env; the loop counts agent steps
-    while global_step < args.total_steps and not run.should_stop:
-        run.maybe_evaluate(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal))
-        eps = epsilon_schedule(global_step, args.start_e, args.end_e, args.epsilon_steps)
-        tau = tau_schedule(global_step, args.total_steps, args.tau_start, args.tau_end)
-        beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)
-        with torch.no_grad():
-            q = q_net(to_t(obs))                                 # Q_theta(s, .)  [N, A]
-            hp = h_hat = None
-            if use_hp:
-                # HP(s, .) from the sub-scores of Sec. III-A; danda's A_hat = Q - mean_a Q
-                adv = (q - q.mean(dim=1, keepdim=True)).cpu().numpy()
-                hp, h_hat = hook.scores(obs, adv, info, phi_s)
-            # Alg. 1 l.4-6: heuristic-biased selection (exploratory Boltzmann branch / greedy branch)
-            actions = select_actions(q, hp, beta_t, eps, tau, rng)
+    def checkpoint() -> None:                                    # everything the loop needs to go on exactly
+        save_checkpoint(run.dir, {
+            "format": CHECKPOINT_FORMAT, "args": asdict(args), "step": global_step,
+            "q_net": q_net.state_dict(), "target": target.state_dict(), "optimizer": optimizer.state_dict(),
+            "hook": hook.state_dict() if use_hp else None, "replay": rb.state_dict(),
+            "rng": rng_state(), "rng_act": rng.bit_generator.state, "rng_replay": rng_replay.bit_generator.state,
+            "envs": env_state(envs), "obs": obs, "info": info, "phi_s": phi_s,
+            "loop": {"loss_v": loss_v, "q_mean": q_mean, "next_log": next_log, "next_ckpt": next_ckpt},
+            "run": run.state_dict(), "audit": audit.state_dict()})
 
-        # Alg. 1 l.7: s', r, done <- env.step(a)
-        next_obs, reward, terminated, truncated, info = envs.step(actions)
-        global_step += N
-        run.track(reward, terminated, truncated, global_step)
-        done = np.logical_or(terminated, truncated)
-
-        # Alg. 1 l.8: potential-based shaping; Phi(s') = 0 at termination, real final obs at truncation
-        phi_next = next_potential(info, terminated, truncated)
-        r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
-
-        # Alg. 1 l.9: store (s, a, r', s', terminated) in D; s <- s'
-        extras = {}
+    run.start()
+    if not run.resuming:
+        # Alg. 1 l.3: s <- env.reset()  (vector env: later resets happen inside step, SAME_STEP mode)
+        obs, info = envs.reset(seed=args.seed)
+        phi_s = vector_phi(info, N)                              # Phi(s) of the current observation
+    else:
+        # not in Alg. 1: continue an interrupted run from its checkpoint (run.py, same command)
+        try:
+            ck = load_checkpoint(run.dir, str(device))
+        except Exception as exc:  # noqa: BLE001 -- a truncated or foreign file
+            raise UsageError(f"--resume: {run.dir}/checkpoint.pt cannot be read ({exc}); "
+                             "use --fresh to start over") from None
+        if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+            raise UsageError(f"--resume: {run.dir}/checkpoint.pt was written by another version of "
+                             f"algorithms/dqn.py; use --fresh to start over")
+        changed = [k for k, v in asdict(args).items() if k not in RESUME_MAY_CHANGE and ck["args"].get(k) != v]
+        if changed:
+            raise UsageError(f"--resume: {run.dir} was started with other settings ("
+                             + ", ".join(f"--{k.replace('_', '-')} {ck['args'].get(k)}" for k in changed)
+                             + "); repeat them, or use --fresh to start over")
+        q_net.load_state_dict(ck["q_net"])
+        target.load_state_dict(ck["target"])
+        optimizer.load_state_dict(ck["optimizer"])
         if use_hp:
-            extras = dict(reward=reward, phi_s=phi_s, phi_next=phi_next,
-                          violation=final_info_field(info, "violation", done))
-        rb.add(obs, actions, r_shaped, terminated, truncated, real_next_obs(next_obs, info, done), **extras)
-        obs, phi_s = next_obs, vector_phi(info, N)               # next episode's first obs where done
+            hook.load_state_dict(ck["hook"])
+        rb.load_state_dict(ck["replay"])
+        set_rng_state(ck["rng"])
+        rng.bit_generator.state, rng_replay.bit_generator.state = ck["rng_act"], ck["rng_replay"]
+        global_step = ck["step"]
+        loss_v, q_mean, next_log, next_ckpt = (ck["loop"][k] for k in ("loss_v", "q_mean", "next_log", "next_ckpt"))
+        audit.load_state_dict(ck["audit"])
+        if set_env_state(envs, ck["envs"]):
+            obs, info, phi_s = ck["obs"], ck["info"], ck["phi_s"]
+            run.load_state_dict(ck["run"], global_step)
+        else:                                                    # ALE, Box2D, procgen: not restorable
+            print(f"note: the envs of {task.name} cannot be restored; they start new episodes at step "
+                  f"{global_step} (the continuation is not bit-identical)", file=sys.stderr)
+            obs, info = envs.reset(seed=args.seed + global_step)
+            phi_s = vector_phi(info, N)
+            run.load_state_dict({**ck["run"], "ep_ret": None, "ep_len": None}, global_step)  # drop cut episodes
 
-        # Alg. 1 l.10-12: TD update (not in Alg. 1: warm-start, one update every train_freq steps)
-        n_updates = global_step // args.train_freq - (global_step - N) // args.train_freq
-        if global_step >= args.learning_starts and len(rb) > N:
-            for _ in range(n_updates):
-                b = rb.sample(args.batch_size, rng_replay)
-                # Alg. 1 l.11: y <- r' + gamma (1 - terminated) max_a' Qbar(s', a')
-                with torch.no_grad():
-                    next_q = target(to_t(b.next_obs))
-                    y = td_target(to_t(b.rewards), to_t(b.terminated), next_q, args.gamma)
-                q_sa = q_net(to_t(b.obs)).gather(1, to_t(b.actions).long()[:, None]).squeeze(1)
-                # Alg. 1 l.12: gradient step (Huber loss and grad-norm clip 10, Sec. IV-D)
-                loss = F.smooth_l1_loss(q_sa, y)
-                optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(q_net.parameters(), args.max_grad_norm)
-                optimizer.step()
-                loss_v, q_mean = float(loss.detach()), float(q_sa.detach().mean())
+    stop = SignalFlag()                                          # SIGTERM/SIGINT: checkpoint, then exit
+    failure = ""
+    try:
+        # Alg. 1 l.2/l.4: episodes run inside the vector env; the loop counts agent steps
+        while global_step < args.total_steps and not run.should_stop:
+            beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)
+            # ---- not in Alg. 1: evaluation, then the checkpoint (so every log row up to this step precedes it)
+            if run.eval_due(global_step):
+                check_parameters(q_net, global_step, "Q-network parameter")
+            run.maybe_evaluate(global_step, greedy_policy, beta_t)
+            if stop.requested or (args.checkpoint_every and global_step >= next_ckpt):
+                check_parameters(q_net, global_step, "Q-network parameter")
+                if args.checkpoint_every:
+                    next_ckpt = (global_step // args.checkpoint_every + 1) * args.checkpoint_every
+                    checkpoint()
+                if stop.requested:
+                    audit.close()
+                    envs.close()
+                    saved = ("checkpoint saved; run the same command again to resume" if args.checkpoint_every
+                             else "no checkpoint (--checkpoint-every 0): the same command starts over")
+                    print(f"run.py: {signal.Signals(stop.signum).name} at step {global_step}: {saved} "
+                          f"({run.dir})", file=sys.stderr)
+                    raise SystemExit(128 + stop.signum)
+            eps = epsilon_schedule(global_step, args.start_e, args.end_e, args.epsilon_steps)
+            tau = tau_schedule(global_step, args.total_steps, args.tau_start, args.tau_end)
+            with torch.no_grad():
+                q = q_net(to_t(obs))                             # Q_theta(s, .)  [N, A]
+                hp = h_hat = None
                 if use_hp:
-                    # HP memory: the TD errors of this batch, and bheda's Var_a' Qbar(s', a') (0 if absorbing)
-                    delta = (y - q_sa.detach()).cpu().numpy()
-                    next_qvar = (next_q.var(dim=1, unbiased=False) * (1.0 - to_t(b.terminated))).cpu().numpy()
-                    hook.observe(b.obs, b.actions, delta, b.extras["reward"], b.extras["phi_s"],
-                                 b.extras["phi_next"], b.extras["violation"] > 0.5, next_qvar)
+                    # HP(s, .) from the sub-scores of Sec. III-A; danda's A_hat = Q - mean_a Q
+                    adv = (q - q.mean(dim=1, keepdim=True)).cpu().numpy()
+                    hp, h_hat = hook.scores(obs, adv, info, phi_s)
+                # Alg. 1 l.5-6: heuristic-biased selection (exploratory Boltzmann branch / greedy branch)
+                actions = select_actions(q, hp, beta_t, eps, tau, rng)
+            if audit.decision_due(global_step):                  # not in Alg. 1: audit, pi = softmax(Q/tau)
+                audit.decision(global_step, int(hook.memory.codes(obs[:1])[0]), int(actions[0]),
+                               exploration_logits(q, None, 0.0, tau)[0], h_hat[0].double(), beta_t)
+            audit_reward = audit.reward_due(global_step)
+            psi_s0 = np.array(info["psi"][0]) if audit_reward else None
 
-        # Alg. 1 l.13: periodically Qbar <- Q_theta (every target_update agent steps)
-        if global_step // args.target_update > (global_step - N) // args.target_update:
-            target.load_state_dict(q_net.state_dict())
+            # Alg. 1 l.7: s', r, done <- env.step(a)
+            next_obs, reward, terminated, truncated, info = envs.step(actions)
+            global_step += N
+            check_finite("reward from the env", reward, global_step)                 # not in Alg. 1: guard
+            if np.issubdtype(next_obs.dtype, np.floating):
+                check_finite("observation from the env", next_obs, global_step)
+            run.track(reward, terminated, truncated, global_step)
+            done = np.logical_or(terminated, truncated)
 
-        # ---- not in Alg. 1: training metrics, with the audit of Sec. III-D at this acting step ----
-        if global_step >= next_log:
-            next_log += args.log_every
-            kl = audit = 0.0
-            if use_hp and beta_t > 0:
-                base = exploration_logits(q, None, 0.0, tau)       # pi = softmax(Q/tau)
-                biased = exploration_logits(q, hp, beta_t, tau)      # pi' = softmax(Q/tau + beta HP), as sampled
-                kl = float(kl_biased_vs_base(base, biased))
-                dec = hook.prior.decompose(base, h_hat.double(), beta_t)
-                log_odds = torch.log_softmax(biased, -1) - torch.log_softmax(base, -1)
-                audit = float((dec.contrib.sum(-1) - dec.log_z[:, None] - log_odds).abs().max())
-            run.log(global_step, td_loss=loss_v, q_mean=q_mean, epsilon=eps, tau=tau, beta=beta_t,
-                    kl_prior=kl, audit_err=audit)
+            # Alg. 1 l.8: potential-based shaping; Phi(s') = 0 at termination, real final obs at truncation
+            phi_next = next_potential(info, terminated, truncated)
+            r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
+            if audit_reward:                                     # not in Alg. 1: audit, per-predicate increments
+                audit.reward(global_step - N, float(reward[0]), float(r_shaped[0]), psi_s0,
+                             final_info_field(info, "psi", done)[0], bool(terminated[0]), task.predicate_names)
+
+            # Alg. 1 l.9: store (s, a, r', s', terminated) in D; s <- s'
+            extras = {}
+            if use_hp:
+                extras = dict(reward=reward, phi_s=phi_s, phi_next=phi_next,
+                              violation=final_info_field(info, "violation", done))
+            rb.add(obs, actions, r_shaped, terminated, truncated, real_next_obs(next_obs, info, done), **extras)
+            obs, phi_s = next_obs, vector_phi(info, N)           # next episode's first obs where done
+
+            # Alg. 1 l.10-11: TD update (not in Alg. 1: warm-start, one update every train_freq steps)
+            n_updates = global_step // args.train_freq - (global_step - N) // args.train_freq
+            if global_step >= args.learning_starts and len(rb) > N:
+                for _ in range(n_updates):
+                    b = rb.sample(args.batch_size, rng_replay)
+                    # Alg. 1 l.10: y <- r' + gamma (1 - terminated) max_a' Qbar(s', a')
+                    with torch.no_grad():
+                        next_q = target(to_t(b.next_obs))
+                        y = td_target(to_t(b.rewards), to_t(b.terminated), next_q, args.gamma)
+                    q_sa = q_net(to_t(b.obs)).gather(1, to_t(b.actions).long()[:, None]).squeeze(1)
+                    # Alg. 1 l.11: gradient step (Huber loss and grad-norm clip 10, Sec. IV-D)
+                    loss = F.smooth_l1_loss(q_sa, y)
+                    check_finite("TD loss", loss, global_step)                     # not in Alg. 1: guard
+                    optimizer.zero_grad()
+                    loss.backward()
+                    grad_norm = nn.utils.clip_grad_norm_(q_net.parameters(), args.max_grad_norm)
+                    check_finite("gradient norm", grad_norm, global_step)          # not in Alg. 1: guard
+                    optimizer.step()
+                    loss_v, q_mean = float(loss.detach()), float(q_sa.detach().mean())
+                    if use_hp:
+                        # HP memory: the TD errors of this batch, and bheda's Var_a' Qbar(s', a') (0 if absorbing)
+                        delta = (y - q_sa.detach()).cpu().numpy()
+                        next_qvar = (next_q.var(dim=1, unbiased=False) * (1.0 - to_t(b.terminated))).cpu().numpy()
+                        hook.observe(b.obs, b.actions, delta, b.extras["reward"], b.extras["phi_s"],
+                                     b.extras["phi_next"], b.extras["violation"] > 0.5, next_qvar)
+
+            # Alg. 1 l.12: periodically Qbar <- Q_theta (every target_update agent steps)
+            if global_step // args.target_update > (global_step - N) // args.target_update:
+                target.load_state_dict(q_net.state_dict())
+
+            # ---- not in Alg. 1: training metrics, with the audit of Sec. III-D at this acting step ----
+            if global_step >= next_log:
+                next_log += args.log_every
+                kl = audit_err = 0.0
+                if use_hp and beta_t > 0:
+                    base = exploration_logits(q, None, 0.0, tau)       # pi = softmax(Q/tau)
+                    biased = exploration_logits(q, hp, beta_t, tau)      # pi' = softmax(Q/tau + beta HP), as sampled
+                    kl = float(kl_biased_vs_base(base, biased))
+                    dec = hook.prior.decompose(base, h_hat.double(), beta_t)
+                    log_odds = torch.log_softmax(biased, -1) - torch.log_softmax(base, -1)
+                    audit_err = float((dec.contrib.sum(-1) - dec.log_z[:, None] - log_odds).abs().max())
+                run.log(global_step, td_loss=loss_v, q_mean=q_mean, epsilon=eps, tau=tau, beta=beta_t,
+                        kl_prior=kl, audit_err=audit_err)
+        check_parameters(q_net, global_step, "Q-network parameter")
+    except NonFiniteError as exc:                                # not in Alg. 1: the non-finite guard
+        failure = str(exc)
+    finally:
+        stop.restore()
 
     # ---- not in Alg. 1: a last evaluation of the final policy, then the summary ----------------
-    run.final_evaluate(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal))
+    if failure:
+        print(f"run.py: error: {failure}; the run stopped and {run.dir} is marked failed "
+              f"(its last good checkpoint is kept)", file=sys.stderr)
+    else:
+        run.final_evaluate(global_step, greedy_policy,
+                           beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal))
     envs.close()
-    summary = run.finish(global_step, replay_mb=round(rb.nbytes / 2 ** 20, 1))
+    audit.close()
+    summary = run.finish(global_step, status="failed" if failure else "finished", reason=failure,
+                         replay_mb=round(rb.nbytes / 2 ** 20, 1))
     summary["run_dir"] = str(run.dir)
     if inspect is not None:
         inspect.update(replay=rb, q_net=q_net, hook=hook)

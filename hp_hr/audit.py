@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Sequence
 
@@ -37,7 +38,7 @@ class AuditLog:
     def __init__(self, run_dir: Path, total_steps: int, prior: HeuristicPrior | None,
                  action_names: Sequence[str] = (), predicate_names: Sequence[str] = (),
                  alpha: Sequence[float] = (), gamma: float = 0.99, lam: float = 0.0,
-                 max_records: int = 2000, enabled: bool = True):
+                 max_records: int = 2000, enabled: bool = True, resume: bool = False):
         self.enabled = enabled
         self.prior = prior
         self.every = max(1, math.ceil(total_steps / max(1, max_records)))
@@ -46,8 +47,11 @@ class AuditLog:
         self._next_decision = 0
         self._next_reward = 0
         self.fh = None
-        if enabled:
-            self.fh = open(Path(run_dir) / AUDIT_FILE, "w")
+        path = Path(run_dir) / AUDIT_FILE
+        if enabled and resume and path.exists():
+            self.fh = open(path, "a")            # continued by ``load_state_dict`` (a resumed run)
+        elif enabled:
+            self.fh = open(path, "w")
             self._write({"kind": "header", "components": list(COMPONENTS),
                          "weights": prior.w.tolist() if prior is not None else None,
                          "action_names": list(action_names), "predicates": list(predicate_names),
@@ -84,6 +88,20 @@ class AuditLog:
         self._write({"kind": "reward", "step": int(step), "reward": float(reward), "shaped": float(shaped),
                      "terminated": bool(terminated), "increments": dict(zip(names, inc.tolist()))})
         self._next_reward = step + self.every
+
+    def state_dict(self) -> dict:
+        """What a checkpoint needs to continue the log: the sampling schedule and the file length."""
+        return {"next_decision": self._next_decision, "next_reward": self._next_reward,
+                "bytes": self.fh.tell() if self.fh is not None else 0}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue after a checkpoint: records written after it are cut off, so none is duplicated."""
+        self._next_decision, self._next_reward = state["next_decision"], state["next_reward"]
+        if self.fh is not None and state["bytes"] > 0:
+            path = Path(self.fh.name)
+            self.fh.close()
+            os.truncate(path, min(state["bytes"], path.stat().st_size))
+            self.fh = open(path, "a")
 
     def close(self) -> None:
         if self.fh is not None:

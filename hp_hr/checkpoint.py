@@ -70,8 +70,16 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+# envs that pickle without error but do not come back as they were: Box2D's world is not in the
+# pickle (the restored env fails its first step), and ALE's restored emulator diverges at once
+NOT_RESTORABLE = ("gymnasium.envs.box2d", "ale_py")
+
+
 def env_state(envs) -> bytes | None:
-    """The pickled sub-envs and the vector env's bookkeeping, or None where they cannot be pickled."""
+    """The pickled sub-envs and the vector env's bookkeeping, or None where they cannot be pickled
+    or would not be restored exactly (``NOT_RESTORABLE``)."""
+    if any(type(e.unwrapped).__module__.startswith(NOT_RESTORABLE) for e in envs.envs):
+        return None
     try:
         return pickle.dumps({"envs": envs.envs, "autoreset": getattr(envs, "_autoreset_envs", None),
                              "action_space": envs.action_space})

@@ -106,7 +106,8 @@ class CsvLog:
         self.fh.close()
         with open(self.path, newline="") as fh:
             rows = list(csv.reader(fh))
-        keep = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= step]
+        # a row cut short by a kill has the wrong number of fields: drop it with the rest
+        keep = [rows[0]] + [r for r in rows[1:] if len(r) == len(rows[0]) and int(r[0]) <= step]
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerows(keep)
         fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix="." + self.path.name, suffix=".tmp")
@@ -160,7 +161,16 @@ class Run:
         self.dir.mkdir(parents=True, exist_ok=True)
         from hp_hr.checkpoint import CHECKPOINT_FILE
         fresh = getattr(args, "fresh", False)
-        if (self.dir / "summary.json").exists():
+        summary_path = self.dir / "summary.json"
+        if summary_path.exists() and not fresh:
+            try:
+                status = json.loads(summary_path.read_text()).get("status", "unknown")
+            except (OSError, ValueError):
+                status = "unreadable"
+            if status != "finished":
+                from hp_hr.cli import UsageError
+                raise UsageError(f"--out: {self.dir} holds a run that ended with status {status!r} (see its "
+                                 "summary.json; its last good checkpoint is kept); pass --fresh to start over")
             print(f"note: {self.dir} held a finished run; starting it over", file=sys.stderr)
             fresh = True
         # a checkpoint without summary.json is an interrupted run: continue it unless --fresh
@@ -214,7 +224,8 @@ class Run:
         """What a checkpoint needs to continue the logs exactly where they stopped."""
         return {"next_eval": self.next_eval, "eval_history": list(self.eval_history),
                 "stopper": None if self.stopper is None else vars(self.stopper).copy(),
-                "ep_ret": self._ep_ret, "ep_len": self._ep_len, "elapsed": self.elapsed()}
+                "ep_ret": self._ep_ret, "ep_len": self._ep_len, "elapsed": self.elapsed(),
+                "should_stop": self.should_stop, "early_stopped": self.early_stopped}
 
     def load_state_dict(self, state: dict, step: int) -> None:
         """Continue a run from a checkpoint taken at ``step``: the CSVs keep only rows up to it."""
@@ -223,6 +234,8 @@ class Run:
         if self.stopper is not None and state["stopper"] is not None:
             vars(self.stopper).update(state["stopper"])
         self._ep_ret, self._ep_len = state["ep_ret"], state["ep_len"]
+        self.should_stop = state.get("should_stop", False)          # early stopping fired at the checkpoint
+        self.early_stopped = state.get("early_stopped", False)
         self._elapsed_before = state["elapsed"]
         for log in (self.evals, self.train):
             log.truncate_after(step)

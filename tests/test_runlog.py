@@ -57,3 +57,16 @@ def test_atomic_json_leaves_no_partial_file(tmp_path):
     assert not path.exists() and list(tmp_path.iterdir()) == []
     write_json_atomic(path, {"a": 1})
     assert json.loads(path.read_text()) == {"a": 1}
+
+
+def test_a_failed_run_is_not_silently_overwritten(tmp_path):
+    from hp_hr.cli import UsageError
+    run, _ = _run(tmp_path)
+    run.start()
+    run.finish(10, status="failed", reason="non-finite TD loss at step 10")
+    (run.dir / "checkpoint.pt").write_bytes(b"last good checkpoint")
+    with pytest.raises(UsageError, match="status 'failed'.*--fresh"):
+        _run(tmp_path)
+    assert (run.dir / "checkpoint.pt").exists()
+    fresh, _ = _run(tmp_path, fresh=True)
+    assert not (fresh.dir / "checkpoint.pt").exists() and not (fresh.dir / "summary.json").exists()
