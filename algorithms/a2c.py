@@ -17,7 +17,8 @@ Line numbers of Alg. 2 count its Input line as l.1 and skip its comment line (as
 Hyperparameters of Sec. IV-D: 8 envs, T = 5, Adam lr 1e-3, gamma 0.99, GAE 0.95, value coef 0.5,
 entropy coef 0.01, grad clip 0.5.  The network, GAE, the danda advantage and the continuous HP
 resampling are PPO's (``algorithms/ppo.py``); see that file's docstring for the off-policy note and
-the continuous-action reading.
+the continuous-action reading.  So are the checkpoints, resumption, the non-finite guard and the
+audit trail (``Keeper``, ``Audit``); a checkpoint is written at the end of a rollout's update.
 """
 from __future__ import annotations
 
@@ -27,7 +28,9 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from algorithms.ppo import ActorCritic, env_action, gae, greedy_policy, hp_resample, obs_tensor, soft_advantage
+from algorithms.ppo import (ActorCritic, Audit, Keeper, check_room, env_action, gae, greedy_policy, hp_resample,
+                            obs_tensor, soft_advantage)
+from hp_hr.checkpoint import NonFiniteError
 from hp_hr.cli import CommonArgs, UsageError, arg
 from hp_hr.envs import final_info_field, make_vector_env, real_next_obs
 from hp_hr.potential import next_potential, shaped_reward, vector_phi
@@ -87,113 +90,137 @@ def train(args: Args, task) -> dict:
     b_term, b_trunc = (torch.zeros((T, n), dtype=torch.bool, device=device) for _ in range(2))
     m_obs, m_act, m_rew, m_phi, m_phin, m_viol = [], [], [], [], [], []
 
+    # not in Alg. 2: the run folder, the audit trail, checkpoints and the non-finite guard (ppo.py)
+    check_room(args, agent, hook)
     run = Run(args, task, metrics=METRICS)
+    audit = Audit(args, run, task, envs, hook, candidates=0 if agent.discrete else args.hp_candidates)
+    keeper = Keeper(args, run, envs, {"agent": agent, "optimizer": optimizer, "hook": hook}, audit)
     policy = greedy_policy(agent, act_space, device)
     run.start()
-    obs, info = envs.reset(seed=args.seed)
-    phi_s = vector_phi(info, n)                       # Phi of the current observations
-    run.maybe_evaluate(0, policy, beta_schedule(args.beta0, 0, args.total_steps, args.beta_anneal))
     global_step = 0
-    window: list[tuple] = []                          # metrics of the updates since the last log row
+    try:
+        if run.resuming:                              # not in Alg. 2: continue from checkpoint.pt
+            state = keeper.resume()
+            obs, info, phi_s, global_step, first = (state[k] for k in ("obs", "info", "phi_s", "step", "update"))
+            first, window = first + 1, state["window"]
+        else:
+            obs, info = envs.reset(seed=args.seed)
+            phi_s = vector_phi(info, n)               # Phi of the current observations
+            run.maybe_evaluate(0, policy, beta_schedule(args.beta0, 0, args.total_steps, args.beta_anneal))
+            first, window = 1, []                     # window: metrics of the updates since the last log row
+        psi_s = info.get("psi")                       # the predicates of the current observations (audit)
 
-    for update in range(1, num_updates + 1):
-        kl_sum, beta_t = 0.0, 0.0
-        m_obs.clear(); m_act.clear(); m_rew.clear(); m_phi.clear(); m_phin.clear(); m_viol.clear()
+        # Alg. 2 l.2: repeat until the budget is spent
+        for update in range(first, num_updates + 1):
+            kl_sum, beta_t = 0.0, 0.0
+            m_obs.clear(); m_act.clear(); m_rew.clear(); m_phi.clear(); m_phin.clear(); m_viol.clear()
 
-        # ---- Alg. 2 l.3: collect a T-step rollout -------------------------------------------
-        for t in range(T):
-            global_step += n
-            beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)
-            obs_t = obs_tensor(obs, device)
-            with torch.no_grad():
-                head, value = agent(obs_t)
-                dist = agent.dist(head)
-                # Alg. 2 l.4: sample a ∝ pi_theta(a|s) exp(beta_t HP(s, a)), i.e. from logits + beta_t HP
-                if hook is None:
-                    action = dist.sample()
-                elif agent.discrete:
-                    hp, _ = hook.scores(obs, soft_advantage(head).cpu().numpy(), info, phi_s)
-                    biased = hook.prior.bias_logits(head, hp, beta_t)
-                    action = torch.distributions.Categorical(logits=biased).sample()
-                    kl_sum += float(kl_biased_vs_base(head, biased))
-                elif beta_t > 0:
-                    action, kl = hp_resample(dist, obs, hook, info, phi_s, beta_t, args.hp_candidates)
-                    kl_sum += float(kl)
-                else:
-                    action = dist.sample()
-            b_obs[t], b_act[t], b_val[t] = obs_t, action, value
-
-            # Alg. 2 l.5: step the envs
-            next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
-            done = np.logical_or(terminated, truncated)
-            run.track(reward, terminated, truncated, global_step)
-
-            # Alg. 2 l.6: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s)); store
-            phi_next = next_potential(info, terminated, truncated)
-            r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
-            b_rew[t] = torch.as_tensor(r_shaped, dtype=torch.float32, device=device)
-            b_term[t] = torch.as_tensor(terminated, device=device)
-            b_trunc[t] = torch.as_tensor(truncated, device=device)
-
-            # not in Alg. 2: V(real final observation) for the time-limit bootstrap
-            if truncated.any():
-                final = real_next_obs(next_obs, info, done)[truncated]
+            # ---- Alg. 2 l.3: collect a T-step rollout ---------------------------------------
+            for t in range(T):
+                global_step += n
+                beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)
+                obs_t = obs_tensor(obs, device)
                 with torch.no_grad():
-                    b_nextv[t, torch.as_tensor(truncated, device=device)] = agent.value(obs_tensor(final, device))
-            if hook is not None:
-                m_obs.append(obs); m_act.append(env_action(action, act_space)); m_rew.append(reward)
-                m_phi.append(phi_s); m_phin.append(phi_next)
-                m_viol.append(final_info_field(info, "violation", done))
+                    head, value = agent(obs_t)
+                    dist = agent.dist(head)
+                    # Alg. 2 l.4: sample a ∝ pi_theta(a|s) exp(beta_t HP(s, a)), i.e. from logits + beta_t HP
+                    if hook is None:
+                        action = dist.sample()
+                    elif agent.discrete:
+                        hp, h_hat = hook.scores(obs, soft_advantage(head).cpu().numpy(), info, phi_s)
+                        biased = hook.prior.bias_logits(head, hp, beta_t)
+                        action = torch.distributions.Categorical(logits=biased).sample()
+                        kl_sum += float(kl_biased_vs_base(head, biased))
+                        audit.decision(global_step, obs, action, head, h_hat, beta_t)      # Sec. III-D
+                    elif beta_t > 0:
+                        action, kl, pick, h_hat = hp_resample(dist, obs, hook, info, phi_s, beta_t, args.hp_candidates)
+                        kl_sum += float(kl)
+                        audit.decision(global_step, obs, pick, None, h_hat, beta_t)
+                    else:
+                        action = dist.sample()
+                b_obs[t], b_act[t], b_val[t] = obs_t, action, value
 
-            obs, phi_s = next_obs, vector_phi(info, n)
-            run.maybe_evaluate(global_step, policy, beta_t)
+                # Alg. 2 l.5: step the envs
+                next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
+                done = np.logical_or(terminated, truncated)
+                keeper.check(global_step, observation=next_obs, reward=reward)   # not in Alg. 2: the guard
+                run.track(reward, terminated, truncated, global_step)
+
+                # Alg. 2 l.6: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s)); store
+                phi_next = next_potential(info, terminated, truncated)
+                r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
+                audit.reward(global_step, reward, r_shaped, psi_s, info, terminated, truncated)   # Sec. III-D
+                b_rew[t] = torch.as_tensor(r_shaped, dtype=torch.float32, device=device)
+                b_term[t] = torch.as_tensor(terminated, device=device)
+                b_trunc[t] = torch.as_tensor(truncated, device=device)
+
+                # not in Alg. 2: V(real final observation) for the time-limit bootstrap
+                if truncated.any():
+                    final = real_next_obs(next_obs, info, done)[truncated]
+                    with torch.no_grad():
+                        b_nextv[t, torch.as_tensor(truncated, device=device)] = agent.value(obs_tensor(final, device))
+                if hook is not None:
+                    m_obs.append(obs); m_act.append(env_action(action, act_space)); m_rew.append(reward)
+                    m_phi.append(phi_s); m_phin.append(phi_next)
+                    m_viol.append(final_info_field(info, "violation", done))
+
+                obs, phi_s, psi_s = next_obs, vector_phi(info, n), info.get("psi")
+                run.maybe_evaluate(global_step, policy, beta_t)
+                if run.should_stop:
+                    break
             if run.should_stop:
-                break
-        if run.should_stop:
-            break                                       # early stop (Sec. V-C): no update on a partial rollout
+                break                                   # early stop (Sec. V-C): no update on a partial rollout
 
-        # ---- Alg. 2 l.7: returns and advantages on r' (GAE), bootstrapping at time limits -----
-        with torch.no_grad():
-            last_v = agent.value(obs_tensor(obs, device))
-        next_values = torch.cat([b_val[1:], last_v[None]])
-        next_values = torch.where(b_trunc, b_nextv, next_values)
-        advantages, returns = gae(b_rew, b_val, next_values, b_term, b_trunc, args.gamma, args.gae_lambda)
+            # ---- Alg. 2 l.7: returns and advantages on r' (GAE), bootstrapping at time limits -
+            with torch.no_grad():
+                last_v = agent.value(obs_tensor(obs, device))
+            next_values = torch.cat([b_val[1:], last_v[None]])
+            next_values = torch.where(b_trunc, b_nextv, next_values)
+            advantages, returns = gae(b_rew, b_val, next_values, b_term, b_trunc, args.gamma, args.gae_lambda)
 
-        # HP memory: the rollout's TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated) - V(s_t)
-        if hook is not None:
-            delta = b_rew + args.gamma * next_values * (~b_term).float() - b_val
-            hook.observe(np.concatenate(m_obs), np.concatenate(m_act), delta.reshape(-1).cpu().numpy(),
-                         np.concatenate(m_rew), np.concatenate(m_phi), np.concatenate(m_phin),
-                         np.concatenate(m_viol))
+            # HP memory: the rollout's TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated) - V(s_t)
+            if hook is not None:
+                delta = b_rew + args.gamma * next_values * (~b_term).float() - b_val
+                hook.observe(np.concatenate(m_obs), np.concatenate(m_act), delta.reshape(-1).cpu().numpy(),
+                             np.concatenate(m_rew), np.concatenate(m_phi), np.concatenate(m_phin),
+                             np.concatenate(m_viol))
 
-        # ---- Alg. 2 l.8-10: the unchanged A2C loss and one gradient step ----------------------
-        head, new_v = agent(b_obs.reshape((n * T,) + obs_space.shape))
-        dist = agent.dist(head)
-        logp = dist.log_prob(b_act.reshape((n * T,) + act_space.shape))
-        # Alg. 2 l.8: L_pi = -E[log pi_theta(a|s) A']
-        pg_loss = -(logp * advantages.reshape(-1)).mean()
-        # Alg. 2 l.9: L_V = E[(V(s) - G)^2]
-        v_loss = ((new_v - returns.reshape(-1)) ** 2).mean()
-        entropy = dist.entropy().mean()
-        # Alg. 2 l.10: gradient step on actor and critic (one optimiser over the shared network)
-        loss = pg_loss + args.vf_coef * v_loss - args.ent_coef * entropy
-        optimizer.zero_grad()
-        loss.backward()
-        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-        optimizer.step()
+            # ---- Alg. 2 l.8-10: the unchanged A2C loss and one gradient step ------------------
+            head, new_v = agent(b_obs.reshape((n * T,) + obs_space.shape))
+            dist = agent.dist(head)
+            logp = dist.log_prob(b_act.reshape((n * T,) + act_space.shape))
+            # Alg. 2 l.8: L_pi = -E[log pi_theta(a|s) A']
+            pg_loss = -(logp * advantages.reshape(-1)).mean()
+            # Alg. 2 l.9: L_V = E[(V(s) - G)^2]
+            v_loss = ((new_v - returns.reshape(-1)) ** 2).mean()
+            entropy = dist.entropy().mean()
+            # Alg. 2 l.10: gradient step on actor and critic (one optimiser over the shared network)
+            loss = pg_loss + args.vf_coef * v_loss - args.ent_coef * entropy
+            optimizer.zero_grad()
+            loss.backward()
+            grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            keeper.check(global_step, loss=loss, gradient_norm=grad_norm)   # not in Alg. 2: the guard
+            optimizer.step()
 
-        # not in Alg. 2: one train.csv row per ~2048 steps, the means of that window's updates
-        f_ret, f_val = returns.reshape(-1), b_val.reshape(-1)
-        var_ret = f_ret.var()
-        window.append((pg_loss.item(), v_loss.item(), entropy.item(),
-                       float(1 - (f_ret - f_val).var() / var_ret) if var_ret > 0 else float("nan"), kl_sum / T))
-        if len(window) * n * T >= 2048 or update == num_updates:
-            means = [float(np.nanmean(col)) if np.isfinite(col).any() else float("nan") for col in np.array(window).T]
-            run.log(global_step, **dict(zip(METRICS[:5], means)), beta=beta_t)
-            window.clear()
+            # not in Alg. 2: one train.csv row per ~2048 steps, the means of that window's updates
+            f_ret, f_val = returns.reshape(-1), b_val.reshape(-1)
+            var_ret = f_ret.var()
+            window.append((pg_loss.item(), v_loss.item(), entropy.item(),
+                           float(1 - (f_ret - f_val).var() / var_ret) if var_ret > 0 else float("nan"), kl_sum / T))
+            if len(window) * n * T >= 2048 or update == num_updates:
+                means = [float(np.nanmean(c)) if np.isfinite(c).any() else float("nan") for c in np.array(window).T]
+                run.log(global_step, **dict(zip(METRICS[:5], means)), beta=beta_t)
+                window.clear()
+            # not in Alg. 2: finite parameters?  checkpoint when due or on SIGTERM/SIGINT (then stop)
+            keeper.after_update(global_step, update=update, obs=obs, info=info, phi_s=phi_s, window=list(window))
 
-    run.final_evaluate(global_step, policy)           # not in Alg. 2: the final policy's evaluation
-    envs.close()
-    summary = run.finish(global_step)
+        keeper.check_parameters(global_step)
+        run.final_evaluate(global_step, policy)       # not in Alg. 2: the final policy's evaluation
+        summary = run.finish(global_step)
+    except NonFiniteError as exc:                     # not in Alg. 2: stop, mark the run failed
+        summary = keeper.fail(exc, global_step)
+    finally:
+        keeper.close()
+        envs.close()
     summary["run_dir"] = str(run.dir)
     return summary

@@ -33,19 +33,32 @@ candidates and resampling (DESIGN.md §3, as SAC): draw K actions from pi_theta,
 probabilities softmax(beta_t HP(s, a_k)).  The logged KL is then that of the resampling choice
 against a uniform pick, sum_k q_k log(K q_k), an estimate of KL(pi' || pi_theta).
 
+Not in Alg. 2 but in the loop, marked so: the output-folder check, checkpoints (every
+``--checkpoint-every`` steps and on SIGTERM/SIGINT, at the end of an update), resumption of an
+interrupted run, the non-finite guard on observations, rewards, losses, gradient norms and
+parameters, and the audit trail of Sec. III-D (``audit.jsonl``, read by ``run.py --explain``).
+
 This module also holds the pieces A2C and RND-PPO reuse: ``ActorCritic``, ``gae``, ``soft_advantage``,
-``policy_loss`` and ``value_loss``.
+``policy_loss``, ``value_loss``, ``hp_resample`` and the run-keeping helpers ``check_room``, ``Keeper``
+and ``Audit``.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+import signal
+import sys
 from dataclasses import dataclass
+from typing import NoReturn
 
 import numpy as np
 import torch
 import torch.nn as nn
 from gymnasium import spaces
 
+from hp_hr.audit import AuditLog
+from hp_hr.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_output_dir, check_parameters,
+                              env_state, load_checkpoint, rng_state, save_checkpoint, set_env_state, set_rng_state)
 from hp_hr.cli import CommonArgs, UsageError, arg
 from hp_hr.envs import final_info_field, make_vector_env, real_next_obs
 from hp_hr.networks import encoder, layer_init
@@ -109,11 +122,16 @@ class ActorCritic(nn.Module):
         return self.forward(obs)[1]
 
     def dist(self, head: torch.Tensor) -> torch.distributions.Distribution:
-        """pi_theta(.|s) from the policy head's output."""
+        """pi_theta(.|s) from the policy head's output.
+
+        Without torch's argument validation (``validate_args=False``): a NaN weight then shows up as
+        a non-finite loss, which the non-finite guard names, instead of a ValueError deep in torch.
+        """
         if self.discrete:
-            return torch.distributions.Categorical(logits=head)
+            return torch.distributions.Categorical(logits=head, validate_args=False)
         std = self.log_std.expand_as(head).exp()
-        return torch.distributions.Independent(torch.distributions.Normal(head, std), 1)
+        return torch.distributions.Independent(torch.distributions.Normal(head, std, validate_args=False), 1,
+                                               validate_args=False)
 
 
 def soft_advantage(logits: torch.Tensor) -> torch.Tensor:
@@ -234,16 +252,216 @@ def greedy_policy(agent: ActorCritic, action_space: spaces.Space, device):
 def hp_resample(dist, obs_np, hook, info, phi_s, beta_t: float, k: int):
     """Continuous HP (DESIGN.md §3): K candidates from pi_theta, one picked ∝ exp(beta_t HP).
 
-    Returns (actions ``[B, D]``, the resampling KL estimate sum_k q_k log(K q_k), averaged).
+    Returns (actions ``[B, D]``, the resampling KL estimate sum_k q_k log(K q_k) averaged, and for
+    the audit the picked index ``[B]`` and h_hat ``[B, K, 4]``).
     """
     cand = dist.sample((k,)).transpose(0, 1)                              # [B, K, D]
     adv = dist.log_prob(cand.transpose(0, 1)).transpose(0, 1) + dist.entropy()[:, None]   # danda's A_hat
-    hp, _ = hook.scores(obs_np, adv.cpu().numpy(), info, phi_s, candidates=cand.cpu().numpy())
+    hp, h_hat = hook.scores(obs_np, adv.cpu().numpy(), info, phi_s, candidates=cand.cpu().numpy())
     pick_logits = beta_t * hp
     pick = torch.distributions.Categorical(logits=pick_logits).sample()
     q = torch.softmax(pick_logits, -1)
     kl = (q * (torch.log(q + 1e-12) + math.log(k))).sum(-1).mean()
-    return cand[torch.arange(cand.shape[0], device=cand.device), pick], kl
+    return cand[torch.arange(cand.shape[0], device=cand.device), pick], kl, pick, h_hat
+
+
+# ---------------------------------------------------------------------------------------------
+# Not in Alg. 2 -- keeping a long run safe and auditable (shared with a2c.py and rnd_ppo.py):
+# the output-folder check, checkpoints and resumption, the non-finite guard, the audit trail
+# ---------------------------------------------------------------------------------------------
+
+CHECKPOINT_FORMAT = 1
+# arguments that may differ between the interrupted run and its continuation
+RESUME_FREE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "audit", "audit_records")
+
+
+def usage_exit(message: str) -> NoReturn:
+    """Bad input found inside ``train``: one line, exit status 2 (as run.py's own usage errors)."""
+    print(f"run.py: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def checkpoint_bytes(*parts) -> int:
+    """What ``--out`` must hold, generously: two checkpoints (the old one stays until the new one is
+    complete) of the networks with Adam's two moments and the HP memory, plus 64 MiB for the logs."""
+    one = 0
+    for part in parts:
+        if isinstance(part, nn.Module):
+            one += 3 * sum(p.numel() * p.element_size() for p in part.parameters())
+        elif part is not None and hasattr(part, "memory"):
+            one += part.memory.nbytes
+    return 2 * one + 64 * 2 ** 20
+
+
+def check_room(args, *parts) -> None:
+    """Fail now, not hours later, when ``--out`` is not writable or lacks room."""
+    try:
+        check_output_dir(args.out, checkpoint_bytes(*parts))
+    except OSError as exc:                          # PermissionError included
+        usage_exit(str(exc))
+
+
+class Keeper:
+    """Checkpoints on a schedule and on SIGTERM/SIGINT, resumption, and the non-finite guard.
+
+    ``parts`` names everything whose ``state_dict``/``load_state_dict`` a checkpoint carries:
+    networks, optimisers, the HP hook (normaliser and hashed memory), running normalisers.  The
+    training loop calls ``resume()`` instead of its first reset when ``run.resuming``,
+    ``check(step, loss=..., ...)`` on each step's and update's quantities, ``after_update(step, **loop)``
+    after each update with what the loop needs to continue (obs, info, Phi(s), counters), ``fail``
+    when ``NonFiniteError`` stopped it, and ``close()`` at the very end.
+    """
+
+    def __init__(self, args, run: Run, envs, parts: dict, audit: Audit | None = None):
+        self.args, self.run, self.envs, self.audit = args, run, envs, audit
+        self.parts = {k: v for k, v in parts.items() if v is not None}
+        self.every = int(args.checkpoint_every)
+        self.next_save = self.every if self.every > 0 else math.inf
+        self.saved_step: int | None = None
+        self.flag = SignalFlag()
+
+    # ---- the non-finite guard --------------------------------------------------------------
+    def check(self, step: int, **quantities) -> None:
+        """Raise ``NonFiniteError`` naming the first quantity (loss, gradient norm, ...) that holds
+        a NaN or inf; integer data (uint8 images, discrete observations) cannot and is skipped."""
+        for name, value in quantities.items():
+            if isinstance(value, torch.Tensor) and value.is_floating_point():
+                check_finite(name.replace("_", " "), value, step)
+            elif not isinstance(value, torch.Tensor) and np.asarray(value).dtype.kind == "f":
+                check_finite(name.replace("_", " "), value, step)
+
+    def check_parameters(self, step: int) -> None:
+        for part in self.parts.values():
+            if isinstance(part, nn.Module):
+                check_parameters(part, step)
+
+    def fail(self, exc: NonFiniteError, step: int) -> dict:
+        """Mark the run folder failed (summary.json names the quantity and step); the last good
+        checkpoint stays."""
+        kept = (f"the last good checkpoint (step {self.saved_step}) stays in {self.run.dir}"
+                if self.saved_step is not None else "no checkpoint was written before it")
+        print(f"run.py: error: {exc}; the run stopped and summary.json marks it failed; {kept}", file=sys.stderr)
+        return self.run.finish(step, status="failed", reason=str(exc))
+
+    # ---- checkpoints -----------------------------------------------------------------------
+    def after_update(self, step: int, **loop) -> None:
+        """Check the parameters (a NaN weight would break the next rollout's sampling before any
+        loss showed it, and must never replace a good checkpoint); then write checkpoint.pt when
+        ``--checkpoint-every`` says so or a signal arrived.  After a signal, stop the process with
+        status 128 + signum and no summary.json: the run is unfinished, not failed."""
+        self.check_parameters(step)
+        if step < self.next_save and not self.flag.requested:
+            return
+        while self.next_save <= step:
+            self.next_save += self.every
+        audit = None if self.audit is None else self.audit.state_dict()
+        save_checkpoint(self.run.dir, {
+            "format": CHECKPOINT_FORMAT, "args": self._fingerprint(self.args), "step": step,
+            "parts": {k: v.state_dict() for k, v in self.parts.items()}, "rng": rng_state(),
+            "envs": env_state(self.envs), "run": self.run.state_dict(), "loop": loop,
+            "next_save": self.next_save, "audit": audit})
+        self.saved_step = step
+        if self.flag.requested:
+            name = signal.Signals(self.flag.signum).name
+            print(f"run.py: {name} at step {step}: checkpoint saved in {self.run.dir}; run the same command "
+                  "again to resume (--fresh starts over)", file=sys.stderr)
+            self.close()
+            raise SystemExit(128 + self.flag.signum)
+
+    def resume(self) -> dict:
+        """Load checkpoint.pt into every part, the RNGs, the envs and the run log; return the loop's
+        saved state (``step``, ``update``, ``obs``, ``info``, ``phi_s`` and the algorithm's extras)."""
+        try:      # to the CPU, where RNG states must be; each part's load_state_dict moves it to its device
+            ckpt = load_checkpoint(self.run.dir, "cpu")
+        except Exception as exc:                      # noqa: BLE001 -- a truncated or foreign file
+            usage_exit(f"--resume: {self.run.dir / 'checkpoint.pt'} cannot be read ({type(exc).__name__}); "
+                       "start over with --fresh")
+        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+            usage_exit(f"--resume: {self.run.dir / 'checkpoint.pt'} was written by another version of this "
+                       "code (checkpoint format differs); start over with --fresh")
+        mine, saved = self._fingerprint(self.args), ckpt["args"]
+        defaults = {f.name: f.default for f in dataclasses.fields(self.args)}
+        # an argument the checkpoint does not know (added to the code since) must be at its default
+        diff = sorted(k for k in mine if mine[k] != saved.get(k, defaults.get(k)))
+        if diff:
+            k = diff[0]
+            usage_exit(f"--resume: the checkpoint in {self.run.dir} was made with --{k.replace('_', '-')} "
+                       f"{saved.get(k)!r}, this command has {mine[k]!r}; use the same arguments or --fresh")
+        for k, part in self.parts.items():
+            part.load_state_dict(ckpt["parts"][k])
+        loop, step = ckpt["loop"], ckpt["step"]
+        if not set_env_state(self.envs, ckpt["envs"]):
+            # an emulator that cannot be pickled (ALE, Box2D, procgen): fresh episodes, not bit-exact
+            print(f"note: the envs of {self.run.task.name} cannot be saved; resuming at step {step} with "
+                  "freshly reset episodes (not bit-exact)", file=sys.stderr)
+            loop["obs"], loop["info"] = self.envs.reset(seed=self.args.seed + step)
+            loop["phi_s"] = vector_phi(loop["info"], self.envs.num_envs)
+            ckpt["run"]["ep_ret"] = ckpt["run"]["ep_len"] = None
+        self.run.load_state_dict(ckpt["run"], step)
+        self.next_save, self.saved_step = ckpt["next_save"], step
+        if self.audit is not None:
+            self.audit.load_state_dict(ckpt["audit"])
+        set_rng_state(ckpt["rng"])                   # last: nothing above may draw after it
+        return {**loop, "step": step}
+
+    @staticmethod
+    def _fingerprint(args) -> dict:
+        return {k: v for k, v in dataclasses.asdict(args).items() if k not in RESUME_FREE}
+
+    def close(self) -> None:
+        self.flag.restore()
+        if self.audit is not None:
+            self.audit.close()
+
+
+class Audit:
+    """Sec. III-D: the bounded audit trail (``audit.jsonl``) of sub-env 0's decisions and shaped rewards.
+
+    A thin layer over ``hp_hr.audit.AuditLog`` that knows this family's inputs: the state id is the
+    SimHash code of the observation, the base logits are pi_theta's (discrete) or uniform over the K
+    candidates (continuous resampling: pi_theta drew them, the prior picks one).  It reads what the
+    loop computed anyway and draws no random numbers.  On when the prior or the shaping is.
+    """
+
+    def __init__(self, args, run: Run, task, envs, hook, candidates: int = 0):
+        self.hook = hook
+        self.names = tuple(task.predicate_names)
+        base = envs.envs[0].unwrapped
+        if candidates:
+            actions = [f"candidate {k}" for k in range(candidates)]
+        elif hasattr(base, "get_action_meanings"):
+            actions = list(base.get_action_meanings())
+        else:
+            actions = [str(a) for a in range(int(envs.single_action_space.n))]
+        on = args.audit and (hook is not None or args.lam != 0)
+        # a resumed run appends to its audit.jsonl; ``load_state_dict`` cuts what followed the checkpoint
+        self.log = AuditLog(run.dir, args.total_steps, hook.prior if hook is not None else None, actions,
+                            self.names, getattr(envs.envs[0], "alpha", ()), args.gamma, args.lam,
+                            max_records=args.audit_records, enabled=on, resume=run.resuming)
+
+    def decision(self, step: int, obs: np.ndarray, action: torch.Tensor, logits: torch.Tensor | None,
+                 h_hat: torch.Tensor, beta: float) -> None:
+        """Record sub-env 0's decision when one is due; ``logits None``: uniform over the candidates."""
+        if self.log.decision_due(step):
+            state_id = int(self.hook.memory.codes(obs[:1])[0])
+            logits = torch.zeros(h_hat.shape[:2], device=h_hat.device) if logits is None else logits
+            self.log.decision(step, state_id, int(action[0]), logits[0], h_hat[0], beta)
+
+    def reward(self, step: int, reward, shaped, psi_s, info: dict, terminated, truncated) -> None:
+        if self.log.reward_due(step):
+            ended = bool(terminated[0] or truncated[0])
+            psi_next = (info["final_info"] if ended else info)["psi"][0]     # the real s' of sub-env 0
+            self.log.reward(step, reward[0], shaped[0], psi_s[0], psi_next, bool(terminated[0]), self.names)
+
+    def state_dict(self) -> dict:
+        return self.log.state_dict()
+
+    def load_state_dict(self, state: dict | None) -> None:
+        if state is not None:
+            self.log.load_state_dict(state)
+
+    def close(self) -> None:
+        self.log.close()
 
 
 METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac", "explained_variance",
@@ -280,125 +498,150 @@ def train(args: Args, task) -> dict:
     # what the HP memory needs besides (s, a, delta): native r, Phi(s), Phi(s'), violations
     m_obs, m_act, m_rew, m_phi, m_phin, m_viol = [], [], [], [], [], []
 
+    # not in Alg. 2: the run folder, the audit trail, checkpoints and the non-finite guard
+    check_room(args, agent, hook)
     run = Run(args, task, metrics=METRICS)
+    audit = Audit(args, run, task, envs, hook, candidates=0 if agent.discrete else args.hp_candidates)
+    keeper = Keeper(args, run, envs, {"agent": agent, "optimizer": optimizer, "hook": hook}, audit)
     policy = greedy_policy(agent, act_space, device)
     run.start()
-    obs, info = envs.reset(seed=args.seed)
-    phi_s = vector_phi(info, n)                       # Phi of the current observations
-    run.maybe_evaluate(0, policy, beta_schedule(args.beta0, 0, args.total_steps, args.beta_anneal))
     global_step = 0
+    try:
+        if run.resuming:                              # not in Alg. 2: continue from checkpoint.pt
+            state = keeper.resume()
+            obs, info, phi_s, global_step, first = (state[k] for k in ("obs", "info", "phi_s", "step", "update"))
+            first += 1
+        else:
+            obs, info = envs.reset(seed=args.seed)
+            phi_s = vector_phi(info, n)               # Phi of the current observations
+            run.maybe_evaluate(0, policy, beta_schedule(args.beta0, 0, args.total_steps, args.beta_anneal))
+            first = 1
+        psi_s = info.get("psi")                       # the predicates of the current observations (audit)
 
-    for update in range(1, num_updates + 1):
-        # not in Alg. 2: PPO's learning-rate annealing
-        lr = args.learning_rate * (1.0 - (update - 1) / num_updates) if args.anneal_lr else args.learning_rate
-        optimizer.param_groups[0]["lr"] = lr
-        kl_sum, beta_t = 0.0, 0.0
-        m_obs.clear(); m_act.clear(); m_rew.clear(); m_phi.clear(); m_phin.clear(); m_viol.clear()
+        # Alg. 2 l.2: repeat, one PPO update per rollout, until the budget is spent
+        for update in range(first, num_updates + 1):
+            # not in Alg. 2: PPO's learning-rate annealing
+            lr = args.learning_rate * (1.0 - (update - 1) / num_updates) if args.anneal_lr else args.learning_rate
+            optimizer.param_groups[0]["lr"] = lr
+            kl_sum, beta_t = 0.0, 0.0
+            m_obs.clear(); m_act.clear(); m_rew.clear(); m_phi.clear(); m_phin.clear(); m_viol.clear()
 
-        # ---- collect a T-step rollout ---------------------------------------------------------
-        for t in range(T):
-            global_step += n
-            beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)
-            obs_t = obs_tensor(obs, device)
-            with torch.no_grad():
-                head, value = agent(obs_t)
-                dist = agent.dist(head)
-                # Alg. 2 l.4: sample a ∝ pi_theta(a|s) exp(beta_t HP(s, a)), i.e. from logits + beta_t HP
-                if hook is None:
-                    action = dist.sample()
-                elif agent.discrete:
-                    hp, _ = hook.scores(obs, soft_advantage(head).cpu().numpy(), info, phi_s)
-                    biased = hook.prior.bias_logits(head, hp, beta_t)
-                    action = torch.distributions.Categorical(logits=biased).sample()
-                    kl_sum += float(kl_biased_vs_base(head, biased))
-                elif beta_t > 0:
-                    action, kl = hp_resample(dist, obs, hook, info, phi_s, beta_t, args.hp_candidates)
-                    kl_sum += float(kl)
-                else:
-                    action = dist.sample()
-                # the loss is unchanged (Alg. 2 comment): keep log pi_theta(a|s), not log pi'(a|s)
-                logp = dist.log_prob(action)
-            b_obs[t], b_act[t], b_logp[t], b_val[t] = obs_t, action, logp, value
-
-            # Alg. 2 l.5: step the envs
-            next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
-            done = np.logical_or(terminated, truncated)
-            run.track(reward, terminated, truncated, global_step)
-
-            # Alg. 2 l.6: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s))
-            phi_next = next_potential(info, terminated, truncated)
-            r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
-            b_rew[t] = torch.as_tensor(r_shaped, dtype=torch.float32, device=device)
-            b_term[t] = torch.as_tensor(terminated, device=device)
-            b_trunc[t] = torch.as_tensor(truncated, device=device)
-
-            # not in Alg. 2: V(real final observation) for the time-limit bootstrap
-            if truncated.any():
-                final = real_next_obs(next_obs, info, done)[truncated]
+            # ---- collect a T-step rollout -----------------------------------------------------
+            for t in range(T):
+                global_step += n
+                beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)
+                obs_t = obs_tensor(obs, device)
                 with torch.no_grad():
-                    b_nextv[t, torch.as_tensor(truncated, device=device)] = agent.value(obs_tensor(final, device))
-            if hook is not None:
-                m_obs.append(obs); m_act.append(env_action(action, act_space)); m_rew.append(reward)
-                m_phi.append(phi_s); m_phin.append(phi_next)
-                m_viol.append(final_info_field(info, "violation", done))
+                    head, value = agent(obs_t)
+                    dist = agent.dist(head)
+                    # Alg. 2 l.4: sample a ∝ pi_theta(a|s) exp(beta_t HP(s, a)), i.e. from logits + beta_t HP
+                    if hook is None:
+                        action = dist.sample()
+                    elif agent.discrete:
+                        hp, h_hat = hook.scores(obs, soft_advantage(head).cpu().numpy(), info, phi_s)
+                        biased = hook.prior.bias_logits(head, hp, beta_t)
+                        action = torch.distributions.Categorical(logits=biased).sample()
+                        kl_sum += float(kl_biased_vs_base(head, biased))
+                        audit.decision(global_step, obs, action, head, h_hat, beta_t)      # Sec. III-D
+                    elif beta_t > 0:
+                        action, kl, pick, h_hat = hp_resample(dist, obs, hook, info, phi_s, beta_t, args.hp_candidates)
+                        kl_sum += float(kl)
+                        audit.decision(global_step, obs, pick, None, h_hat, beta_t)
+                    else:
+                        action = dist.sample()
+                    # the loss is unchanged (Alg. 2 comment): keep log pi_theta(a|s), not log pi'(a|s)
+                    logp = dist.log_prob(action)
+                b_obs[t], b_act[t], b_logp[t], b_val[t] = obs_t, action, logp, value
 
-            obs, phi_s = next_obs, vector_phi(info, n)
-            run.maybe_evaluate(global_step, policy, beta_t)
+                # Alg. 2 l.5: step the envs
+                next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
+                done = np.logical_or(terminated, truncated)
+                keeper.check(global_step, observation=next_obs, reward=reward)   # not in Alg. 2: the guard
+                run.track(reward, terminated, truncated, global_step)
+
+                # Alg. 2 l.6: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s))
+                phi_next = next_potential(info, terminated, truncated)
+                r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
+                audit.reward(global_step, reward, r_shaped, psi_s, info, terminated, truncated)   # Sec. III-D
+                b_rew[t] = torch.as_tensor(r_shaped, dtype=torch.float32, device=device)
+                b_term[t] = torch.as_tensor(terminated, device=device)
+                b_trunc[t] = torch.as_tensor(truncated, device=device)
+
+                # not in Alg. 2: V(real final observation) for the time-limit bootstrap
+                if truncated.any():
+                    final = real_next_obs(next_obs, info, done)[truncated]
+                    with torch.no_grad():
+                        b_nextv[t, torch.as_tensor(truncated, device=device)] = agent.value(obs_tensor(final, device))
+                if hook is not None:
+                    m_obs.append(obs); m_act.append(env_action(action, act_space)); m_rew.append(reward)
+                    m_phi.append(phi_s); m_phin.append(phi_next)
+                    m_viol.append(final_info_field(info, "violation", done))
+
+                obs, phi_s, psi_s = next_obs, vector_phi(info, n), info.get("psi")
+                run.maybe_evaluate(global_step, policy, beta_t)
+                if run.should_stop:
+                    break
+            if run.should_stop:
+                break                                   # early stop (Sec. V-C): no update on a partial rollout
+
+            # ---- Alg. 2 l.7: returns and advantages on r' (GAE), bootstrapping at time limits -
+            with torch.no_grad():
+                last_v = agent.value(obs_tensor(obs, device))
+            next_values = torch.cat([b_val[1:], last_v[None]])
+            next_values = torch.where(b_trunc, b_nextv, next_values)
+            advantages, returns = gae(b_rew, b_val, next_values, b_term, b_trunc, args.gamma, args.gae_lambda)
+
+            # HP memory: the rollout's TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated) - V(s_t)
+            if hook is not None:
+                delta = b_rew + args.gamma * next_values * (~b_term).float() - b_val
+                hook.observe(np.concatenate(m_obs), np.concatenate(m_act), delta.reshape(-1).cpu().numpy(),
+                             np.concatenate(m_rew), np.concatenate(m_phi), np.concatenate(m_phin),
+                             np.concatenate(m_viol))
+
+            # ---- the PPO update (Alg. 2 l.8-10), unchanged by HP -------------------------------
+            f_obs = b_obs.reshape((batch,) + obs_space.shape)
+            f_act = b_act.reshape((batch,) + act_space.shape)
+            f_logp, f_adv, f_ret, f_val = (x.reshape(-1) for x in (b_logp, advantages, returns, b_val))
+            stats = {"policy_loss": [], "value_loss": [], "entropy": [], "approx_kl": [], "clip_frac": []}
+            for _ in range(args.update_epochs):
+                perm = torch.randperm(batch, device=device)
+                for start in range(0, batch, args.minibatch_size):
+                    idx = perm[start:start + args.minibatch_size]
+                    head, new_v = agent(f_obs[idx])
+                    dist = agent.dist(head)
+                    # Alg. 2 l.8 (PPO form): clipped surrogate with the ratio pi_theta / pi_theta_old
+                    pg_loss, info_pg = policy_loss(dist.log_prob(f_act[idx]), f_logp[idx], f_adv[idx],
+                                                   args.clip_coef, args.norm_adv)
+                    # Alg. 2 l.9: value loss towards the returns on r' (clipped around the old values)
+                    v_loss = value_loss(new_v, f_val[idx], f_ret[idx], args.clip_coef, args.clip_vloss)
+                    entropy = dist.entropy().mean()
+                    # Alg. 2 l.10: one gradient step on the combined loss (shared network, one Adam)
+                    loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
+                    optimizer.zero_grad()
+                    loss.backward()
+                    grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    keeper.check(global_step, loss=loss, gradient_norm=grad_norm)   # not in Alg. 2: the guard
+                    optimizer.step()
+                    for key, val in (("policy_loss", pg_loss.item()), ("value_loss", v_loss.item()),
+                                     ("entropy", entropy.item()), *info_pg.items()):
+                        stats[key].append(val)
+
+            var_ret = f_ret.var()
+            explained = float(1 - (f_ret - f_val).var() / var_ret) if var_ret > 0 else float("nan")
+            run.log(global_step, **{k: float(np.mean(v)) for k, v in stats.items()},
+                    explained_variance=explained, kl_biased_vs_base=kl_sum / T, beta=beta_t, learning_rate=lr)
             if run.should_stop:
                 break
-        if run.should_stop:
-            break                                       # early stop (Sec. V-C): no update on a partial rollout
+            # not in Alg. 2: finite parameters?  checkpoint when due or on SIGTERM/SIGINT (then stop)
+            keeper.after_update(global_step, update=update, obs=obs, info=info, phi_s=phi_s)
 
-        # ---- Alg. 2 l.7: returns and advantages on r' (GAE), bootstrapping at time limits -----
-        with torch.no_grad():
-            last_v = agent.value(obs_tensor(obs, device))
-        next_values = torch.cat([b_val[1:], last_v[None]])
-        next_values = torch.where(b_trunc, b_nextv, next_values)
-        advantages, returns = gae(b_rew, b_val, next_values, b_term, b_trunc, args.gamma, args.gae_lambda)
-
-        # HP memory: the rollout's TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated) - V(s_t)
-        if hook is not None:
-            delta = b_rew + args.gamma * next_values * (~b_term).float() - b_val
-            hook.observe(np.concatenate(m_obs), np.concatenate(m_act), delta.reshape(-1).cpu().numpy(),
-                         np.concatenate(m_rew), np.concatenate(m_phi), np.concatenate(m_phin),
-                         np.concatenate(m_viol))
-
-        # ---- the PPO update (Alg. 2 l.8-10), unchanged by HP -----------------------------------
-        f_obs = b_obs.reshape((batch,) + obs_space.shape)
-        f_act = b_act.reshape((batch,) + act_space.shape)
-        f_logp, f_adv, f_ret, f_val = (x.reshape(-1) for x in (b_logp, advantages, returns, b_val))
-        stats = {"policy_loss": [], "value_loss": [], "entropy": [], "approx_kl": [], "clip_frac": []}
-        for _ in range(args.update_epochs):
-            perm = torch.randperm(batch, device=device)
-            for start in range(0, batch, args.minibatch_size):
-                idx = perm[start:start + args.minibatch_size]
-                head, new_v = agent(f_obs[idx])
-                dist = agent.dist(head)
-                # Alg. 2 l.8 (PPO form): clipped surrogate with the ratio pi_theta / pi_theta_old
-                pg_loss, info_pg = policy_loss(dist.log_prob(f_act[idx]), f_logp[idx], f_adv[idx],
-                                               args.clip_coef, args.norm_adv)
-                # Alg. 2 l.9: value loss towards the returns on r' (clipped around the old values)
-                v_loss = value_loss(new_v, f_val[idx], f_ret[idx], args.clip_coef, args.clip_vloss)
-                entropy = dist.entropy().mean()
-                # Alg. 2 l.10: one gradient step on the combined loss (shared network, one Adam)
-                loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
-                optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                optimizer.step()
-                for key, val in (("policy_loss", pg_loss.item()), ("value_loss", v_loss.item()),
-                                 ("entropy", entropy.item()), *info_pg.items()):
-                    stats[key].append(val)
-
-        var_ret = f_ret.var()
-        explained = float(1 - (f_ret - f_val).var() / var_ret) if var_ret > 0 else float("nan")
-        run.log(global_step, **{k: float(np.mean(v)) for k, v in stats.items()},
-                explained_variance=explained, kl_biased_vs_base=kl_sum / T, beta=beta_t, learning_rate=lr)
-        if run.should_stop:
-            break
-
-    run.final_evaluate(global_step, policy)           # not in Alg. 2: the final policy's evaluation
-    envs.close()
-    summary = run.finish(global_step)
+        keeper.check_parameters(global_step)
+        run.final_evaluate(global_step, policy)       # not in Alg. 2: the final policy's evaluation
+        summary = run.finish(global_step)
+    except NonFiniteError as exc:                     # not in Alg. 2: stop, mark the run failed
+        summary = keeper.fail(exc, global_step)
+    finally:
+        keeper.close()
+        envs.close()
     summary["run_dir"] = str(run.dir)
     return summary

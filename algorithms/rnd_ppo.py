@@ -28,7 +28,9 @@ import torch
 import torch.nn as nn
 
 from algorithms import ppo
-from algorithms.ppo import ActorCritic, env_action, gae, greedy_policy, obs_tensor, policy_loss, value_loss
+from algorithms.ppo import (ActorCritic, Keeper, check_room, env_action, gae, greedy_policy, obs_tensor, policy_loss,
+                            value_loss)
+from hp_hr.checkpoint import NonFiniteError
 from hp_hr.cli import arg
 from hp_hr.envs import make_vector_env, real_next_obs
 from hp_hr.networks import layer_init
@@ -109,111 +111,132 @@ def train(args: Args, task) -> dict:
     b_val, b_nextv = (torch.zeros((T, n, 2), device=device) for _ in range(2))
     b_term, b_trunc = (torch.zeros((T, n), dtype=torch.bool, device=device) for _ in range(2))
 
+    # the run folder, checkpoints and the non-finite guard (ppo.py); no prior and no shaping: no audit
+    check_room(args, agent, rnd)
     run = Run(args, task, metrics=METRICS)
+    keeper = Keeper(args, run, envs, {"agent": agent, "optimizer": optimizer, "rnd": rnd,
+                                      "rnd_obs_norm": rnd.obs_norm, "int_return_norm": ret_norm})
     policy = greedy_policy(agent, act_space, device)
     run.start()
-    obs, info = envs.reset(seed=args.seed)
-    run.maybe_evaluate(0, policy, 0.0)
     global_step = 0
+    try:
+        if run.resuming:                              # continue from checkpoint.pt
+            state = keeper.resume()
+            obs, global_step, first, int_return = (state[k] for k in ("obs", "step", "update", "int_return"))
+            first += 1
+        else:
+            obs, info = envs.reset(seed=args.seed)
+            run.maybe_evaluate(0, policy, 0.0)
+            first = 1
 
-    for update in range(1, num_updates + 1):
-        lr = args.learning_rate * (1.0 - (update - 1) / num_updates) if args.anneal_lr else args.learning_rate
-        optimizer.param_groups[0]["lr"] = lr
+        for update in range(first, num_updates + 1):
+            lr = args.learning_rate * (1.0 - (update - 1) / num_updates) if args.anneal_lr else args.learning_rate
+            optimizer.param_groups[0]["lr"] = lr
 
-        # ---- collect a T-step rollout from pi_theta ------------------------------------------
-        for t in range(T):
-            global_step += n
-            obs_t = obs_tensor(obs, device)
-            with torch.no_grad():
-                head, value = agent(obs_t)
-                dist = agent.dist(head)
-                action = dist.sample()
-                logp = dist.log_prob(action)
-            b_obs[t], b_act[t], b_logp[t], b_val[t] = obs_t, action, logp, value
-            next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
-            done = np.logical_or(terminated, truncated)
-            run.track(reward, terminated, truncated, global_step)
-            b_rew[t] = torch.as_tensor(reward, dtype=torch.float32, device=device)
-            b_term[t] = torch.as_tensor(terminated, device=device)
-            b_trunc[t] = torch.as_tensor(truncated, device=device)
-            # the real s' of every transition: the RND input, and V(s') where an episode ended
-            real = obs_tensor(real_next_obs(next_obs, info, done), device)
-            b_next[t] = real
-            if done.any():
-                mask = torch.as_tensor(done, device=device)
+            # ---- collect a T-step rollout from pi_theta --------------------------------------
+            for t in range(T):
+                global_step += n
+                obs_t = obs_tensor(obs, device)
                 with torch.no_grad():
-                    b_nextv[t, mask] = agent.value(real[mask])
-            obs = next_obs
-            run.maybe_evaluate(global_step, policy, 0.0)
+                    head, value = agent(obs_t)
+                    dist = agent.dist(head)
+                    action = dist.sample()
+                    logp = dist.log_prob(action)
+                b_obs[t], b_act[t], b_logp[t], b_val[t] = obs_t, action, logp, value
+                next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
+                done = np.logical_or(terminated, truncated)
+                keeper.check(global_step, observation=next_obs, reward=reward)   # the non-finite guard
+                run.track(reward, terminated, truncated, global_step)
+                b_rew[t] = torch.as_tensor(reward, dtype=torch.float32, device=device)
+                b_term[t] = torch.as_tensor(terminated, device=device)
+                b_trunc[t] = torch.as_tensor(truncated, device=device)
+                # the real s' of every transition: the RND input, and V(s') where an episode ended
+                real = obs_tensor(real_next_obs(next_obs, info, done), device)
+                b_next[t] = real
+                if done.any():
+                    mask = torch.as_tensor(done, device=device)
+                    with torch.no_grad():
+                        b_nextv[t, mask] = agent.value(real[mask])
+                obs = next_obs
+                run.maybe_evaluate(global_step, policy, 0.0)
+                if run.should_stop:
+                    break
             if run.should_stop:
                 break
-        if run.should_stop:
-            break
 
-        # ---- the intrinsic reward: prediction error on the normalised s', over a running std ----
-        flat_next = b_next.reshape(batch, -1)
-        rnd.obs_norm.update(flat_next.float().cpu().numpy())
-        with torch.no_grad():
-            int_raw = rnd(rnd.normalise(flat_next)).reshape(T, n)
-        raw_np = int_raw.cpu().numpy().astype(np.float64)
-        disc = np.zeros((T, n))
-        for t in range(T):                              # the discounted intrinsic return, per env
-            int_return = int_return * args.int_gamma + raw_np[t]
-            disc[t] = int_return
-        ret_norm.update(disc.reshape(-1, 1))
-        int_rew = int_raw / float(np.sqrt(ret_norm.var[0] + 1e-8))
+            # ---- the intrinsic reward: prediction error on the normalised s', over a running std
+            flat_next = b_next.reshape(batch, -1)
+            rnd.obs_norm.update(flat_next.float().cpu().numpy())
+            with torch.no_grad():
+                int_raw = rnd(rnd.normalise(flat_next)).reshape(T, n)
+            raw_np = int_raw.cpu().numpy().astype(np.float64)
+            disc = np.zeros((T, n))
+            for t in range(T):                          # the discounted intrinsic return, per env
+                int_return = int_return * args.int_gamma + raw_np[t]
+                disc[t] = int_return
+            ret_norm.update(disc.reshape(-1, 1))
+            int_rew = int_raw / float(np.sqrt(ret_norm.var[0] + 1e-8))
 
-        # ---- returns and advantages: extrinsic (episodic) and intrinsic (non-episodic) ----------
-        with torch.no_grad():
-            last_v = agent.value(obs_tensor(obs, device))
-        next_values = torch.cat([b_val[1:], last_v[None]])
-        next_values[b_trunc] = b_nextv[b_trunc]                       # extrinsic: bootstrap at time limits
-        adv_e, ret_e = gae(b_rew, b_val[..., 0], next_values[..., 0], b_term, b_trunc, args.gamma, args.gae_lambda)
-        done_t = b_term | b_trunc
-        next_vi = torch.where(done_t, b_nextv[..., 1], next_values[..., 1])  # intrinsic: V_I(real s') always
-        adv_i, ret_i = gae(int_rew, b_val[..., 1], next_vi, torch.zeros_like(done_t), done_t,
-                           args.int_gamma, args.gae_lambda)
-        int_weight = rnd_weight_schedule(args.int_coef, global_step, args.total_steps, args.int_anneal)
-        advantages = adv_e + int_weight * adv_i
+            # ---- returns and advantages: extrinsic (episodic) and intrinsic (non-episodic) ------
+            with torch.no_grad():
+                last_v = agent.value(obs_tensor(obs, device))
+            next_values = torch.cat([b_val[1:], last_v[None]])
+            next_values[b_trunc] = b_nextv[b_trunc]                       # extrinsic: bootstrap at time limits
+            adv_e, ret_e = gae(b_rew, b_val[..., 0], next_values[..., 0], b_term, b_trunc, args.gamma,
+                               args.gae_lambda)
+            done_t = b_term | b_trunc
+            next_vi = torch.where(done_t, b_nextv[..., 1], next_values[..., 1])  # intrinsic: V_I(real s') always
+            adv_i, ret_i = gae(int_rew, b_val[..., 1], next_vi, torch.zeros_like(done_t), done_t,
+                               args.int_gamma, args.gae_lambda)
+            int_weight = rnd_weight_schedule(args.int_coef, global_step, args.total_steps, args.int_anneal)
+            advantages = adv_e + int_weight * adv_i
 
-        # ---- the PPO update with two value heads and the predictor's distillation loss ---------
-        f_obs = b_obs.reshape((batch,) + obs_space.shape)
-        f_next = rnd.normalise(flat_next)
-        f_act = b_act.reshape((batch,) + act_space.shape)
-        f_logp, f_adv = b_logp.reshape(-1), advantages.reshape(-1)
-        f_ret = torch.stack([ret_e, ret_i], -1).reshape(batch, 2)
-        f_val = b_val.reshape(batch, 2)
-        stats = {k: [] for k in ("policy_loss", "value_loss", "value_loss_int", "rnd_loss", "entropy",
-                                 "approx_kl", "clip_frac")}
-        for _ in range(args.update_epochs):
-            perm = torch.randperm(batch, device=device)
-            for start in range(0, batch, args.minibatch_size):
-                idx = perm[start:start + args.minibatch_size]
-                head, new_v = agent(f_obs[idx])
-                dist = agent.dist(head)
-                pg_loss, info_pg = policy_loss(dist.log_prob(f_act[idx]), f_logp[idx], f_adv[idx],
-                                               args.clip_coef, args.norm_adv)
-                v_e = value_loss(new_v[:, 0], f_val[idx, 0], f_ret[idx, 0], args.clip_coef, args.clip_vloss)
-                v_i = value_loss(new_v[:, 1], f_val[idx, 1], f_ret[idx, 1], args.clip_coef, args.clip_vloss)
-                rnd_loss = rnd(f_next[idx]).mean()
-                entropy = dist.entropy().mean()
-                loss = pg_loss - args.ent_coef * entropy + args.vf_coef * (v_e + v_i) + rnd_loss
-                optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(params, args.max_grad_norm)
-                optimizer.step()
-                for key, val in (("policy_loss", pg_loss.item()), ("value_loss", v_e.item()),
-                                 ("value_loss_int", v_i.item()), ("rnd_loss", rnd_loss.item()),
-                                 ("entropy", entropy.item()), *info_pg.items()):
-                    stats[key].append(val)
+            # ---- the PPO update with two value heads and the predictor's distillation loss -----
+            f_obs = b_obs.reshape((batch,) + obs_space.shape)
+            f_next = rnd.normalise(flat_next)
+            f_act = b_act.reshape((batch,) + act_space.shape)
+            f_logp, f_adv = b_logp.reshape(-1), advantages.reshape(-1)
+            f_ret = torch.stack([ret_e, ret_i], -1).reshape(batch, 2)
+            f_val = b_val.reshape(batch, 2)
+            stats = {k: [] for k in ("policy_loss", "value_loss", "value_loss_int", "rnd_loss", "entropy",
+                                     "approx_kl", "clip_frac")}
+            for _ in range(args.update_epochs):
+                perm = torch.randperm(batch, device=device)
+                for start in range(0, batch, args.minibatch_size):
+                    idx = perm[start:start + args.minibatch_size]
+                    head, new_v = agent(f_obs[idx])
+                    dist = agent.dist(head)
+                    pg_loss, info_pg = policy_loss(dist.log_prob(f_act[idx]), f_logp[idx], f_adv[idx],
+                                                   args.clip_coef, args.norm_adv)
+                    v_e = value_loss(new_v[:, 0], f_val[idx, 0], f_ret[idx, 0], args.clip_coef, args.clip_vloss)
+                    v_i = value_loss(new_v[:, 1], f_val[idx, 1], f_ret[idx, 1], args.clip_coef, args.clip_vloss)
+                    rnd_loss = rnd(f_next[idx]).mean()
+                    entropy = dist.entropy().mean()
+                    loss = pg_loss - args.ent_coef * entropy + args.vf_coef * (v_e + v_i) + rnd_loss
+                    optimizer.zero_grad()
+                    loss.backward()
+                    grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+                    keeper.check(global_step, loss=loss, gradient_norm=grad_norm)   # the non-finite guard
+                    optimizer.step()
+                    for key, val in (("policy_loss", pg_loss.item()), ("value_loss", v_e.item()),
+                                     ("value_loss_int", v_i.item()), ("rnd_loss", rnd_loss.item()),
+                                     ("entropy", entropy.item()), *info_pg.items()):
+                        stats[key].append(val)
 
-        var_ret = f_ret[:, 0].var()
-        explained = float(1 - (f_ret[:, 0] - f_val[:, 0]).var() / var_ret) if var_ret > 0 else float("nan")
-        run.log(global_step, **{k: float(np.mean(v)) for k, v in stats.items()}, explained_variance=explained,
-                intrinsic_reward=float(int_raw.mean()), int_weight=int_weight, learning_rate=lr)
+            var_ret = f_ret[:, 0].var()
+            explained = float(1 - (f_ret[:, 0] - f_val[:, 0]).var() / var_ret) if var_ret > 0 else float("nan")
+            run.log(global_step, **{k: float(np.mean(v)) for k, v in stats.items()}, explained_variance=explained,
+                    intrinsic_reward=float(int_raw.mean()), int_weight=int_weight, learning_rate=lr)
+            # finite parameters?  checkpoint when due or on SIGTERM/SIGINT (then stop)
+            keeper.after_update(global_step, update=update, obs=obs, info=info, int_return=int_return.copy())
 
-    run.final_evaluate(global_step, policy)           # the final policy's evaluation
-    envs.close()
-    summary = run.finish(global_step)
+        keeper.check_parameters(global_step)
+        run.final_evaluate(global_step, policy)       # the final policy's evaluation
+        summary = run.finish(global_step)
+    except NonFiniteError as exc:                     # stop, mark the run failed
+        summary = keeper.fail(exc, global_step)
+    finally:
+        keeper.close()
+        envs.close()
     summary["run_dir"] = str(run.dir)
     return summary

@@ -104,3 +104,27 @@ def test_ppo_bootstraps_from_the_real_final_observation(monkeypatch, tmp_path):
     # and where no episode ended, next_values is simply V of the next stored observation
     keep = ~(terminated | truncated)[:-1]
     assert torch.equal(next_values[:-1][keep], values[1:][keep])
+
+
+def test_a2c_bootstraps_from_the_real_final_observation(monkeypatch, tmp_path):
+    """A2C shares ``gae`` with PPO; its rollout too passes V(final obs) at a time limit."""
+    from algorithms import a2c
+    task = Task(name="PaysOne", gym_id="PaysOne", build=lambda train: gym.wrappers.TimeLimit(PaysOne(), 3),
+                domain="test", action="discrete", network="mlp", budget=40, eval_every=40,
+                eval_episodes=1, algos=DISCRETE_ALGOS)
+    seen = []
+    real_gae = a2c.gae
+
+    def spy(rewards, values, next_values, terminated, truncated, gamma, lam):
+        seen.append((values.clone(), next_values.clone(), terminated.clone(), truncated.clone()))
+        return real_gae(rewards, values, next_values, terminated, truncated, gamma, lam)
+
+    monkeypatch.setattr(a2c, "gae", spy)
+    args = resolve(a2c.Args(algo="a2c", env="PaysOne", total_steps=40, num_envs=2, num_steps=5,
+                            out=str(tmp_path), quiet=True, early_stop=False), task)
+    a2c.train(args, task)
+    values, next_values, terminated, truncated = seen[0]
+    assert truncated[2].all() and not terminated.any()             # the 3-step limit ends row 2
+    assert torch.all(next_values[2] != values[3])                    # V(final obs), not V(reset obs)
+    keep = ~(terminated | truncated)[:-1]
+    assert torch.equal(next_values[:-1][keep], values[1:][keep])
