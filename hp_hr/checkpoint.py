@@ -115,10 +115,13 @@ class SignalFlag:
     def _handle(self, signum, frame):
         self.requested = True
         self.signum = signum
+        # a second Ctrl-C / SIGTERM ends the process at once, without waiting for the checkpoint
+        old = self._old.get(signum)
+        signal.signal(signum, old if old is not None else signal.SIG_DFL)
 
     def restore(self) -> None:
         for sig, old in self._old.items():
-            signal.signal(sig, old)
+            signal.signal(sig, old if old is not None else signal.SIG_DFL)
 
 
 def check_finite(name: str, value: Any, step: int) -> None:

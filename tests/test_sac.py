@@ -146,6 +146,26 @@ def test_replay_keeps_final_observation_at_time_limit(tmp_path):
     envs.close()
 
 
+def test_replay_state_dict_round_trip_after_the_ring_wraps():
+    """A checkpoint holds only the filled part; a fresh buffer loaded from it samples the same
+    batches from the same generator state, and a buffer of another capacity is refused."""
+    rb = sac.ReplayBuffer(7, (3,), 2, np.float32)
+    for t in range(3):                                              # 3 x 4 = 12 transitions > 7
+        rb.add(np.full((4, 3), t, np.float32), np.full((4, 2), t, np.float32), np.full((4, 3), t + 1, np.float32),
+               reward=np.arange(4) + t, terminated=np.zeros(4))
+    state = rb.state_dict()
+    assert state["size"] == 7 and state["pos"] == 5 and len(state["obs"]) == 7
+    young = sac.ReplayBuffer(7, (3,), 2, np.float32)
+    young.add(np.zeros((2, 3), np.float32), np.zeros((2, 2), np.float32), np.zeros((2, 3), np.float32))
+    assert len(young.state_dict()["obs"]) == 2                      # only the filled rows are saved
+    other = sac.ReplayBuffer(7, (3,), 2, np.float32)
+    other.load_state_dict(state)
+    a, b = rb.sample(np.random.default_rng(5), 16), other.sample(np.random.default_rng(5), 16)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="another shape"):
+        sac.ReplayBuffer(8, (3,), 2, np.float32).load_state_dict(state)
+
+
 # ---------------------------------------------------------------------------------------------
 # H-SAC's SIR draw from pi' ∝ pi * exp(beta * HP)
 # ---------------------------------------------------------------------------------------------
@@ -154,10 +174,12 @@ def test_sir_selection_probabilities_are_softmax_of_beta_hp():
     torch.manual_seed(0)
     cand = torch.randn(6, 5, 2)
     hp = torch.rand(6, 5) * 2 - 1
-    chosen, probs = sac.sir_select(cand, hp, beta=0.6)
+    chosen, probs, idx = sac.sir_select(cand, hp, beta=0.6)
     torch.testing.assert_close(probs, torch.softmax(0.6 * hp, -1))
     # every chosen action is one of its row's candidates
     assert all(any(torch.equal(chosen[b], cand[b, k]) for k in range(5)) for b in range(6))
+    # ... namely the one at the returned index (the audit records that index)
+    assert idx.shape == (6,) and all(torch.equal(chosen[b], cand[b, idx[b]]) for b in range(6))
 
 
 def test_sir_approaches_tilted_distribution_as_k_grows():
@@ -175,7 +197,7 @@ def test_sir_approaches_tilted_distribution_as_k_grows():
         g = torch.Generator().manual_seed(seed)
         cand = torch.randn(n, k, 1, generator=g, dtype=torch.float64)
         torch.manual_seed(seed + 1000)   # sir_select draws from the global stream: a seed unlike g's
-        chosen, _ = sac.sir_select(cand, torch.tanh(2 * cand[..., 0]), beta)
+        chosen, _, _ = sac.sir_select(cand, torch.tanh(2 * cand[..., 0]), beta)
         x = torch.sort(chosen[:, 0]).values
         model = cdf[torch.searchsorted(grid, x).clamp(max=len(grid) - 1)]
         emp = torch.arange(1, n + 1, dtype=torch.float64) / n
