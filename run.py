@@ -13,10 +13,11 @@ import argparse
 import importlib
 import os
 import sys
+from typing import NoReturn
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")   # one thread unless --threads says otherwise
 
-# algorithm name -> (module, the issue that delivers it)
+# algorithm name -> the module that implements it (H-variants share their base file)
 ALGOS = {
     "dqn": "algorithms.dqn", "h-dqn": "algorithms.dqn",
     "a2c": "algorithms.a2c", "h-a2c": "algorithms.a2c",
@@ -26,7 +27,7 @@ ALGOS = {
 }
 
 
-def usage_exit(message: str) -> "NoReturn":  # noqa: F821
+def usage_exit(message: str) -> NoReturn:
     print(f"run.py: error: {message}", file=sys.stderr)
     sys.exit(2)
 

@@ -13,7 +13,6 @@
 """
 from __future__ import annotations
 
-import os
 import pickle
 import random
 import shutil
@@ -33,19 +32,8 @@ class NonFiniteError(RuntimeError):
 
 
 def save_checkpoint(run_dir: Path, state: dict) -> Path:
-    path = Path(run_dir) / CHECKPOINT_FILE
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".checkpoint.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(state, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    from hp_hr.runlog import atomic_write
+    return atomic_write(Path(run_dir) / CHECKPOINT_FILE, lambda fh: torch.save(state, fh))
 
 
 def load_checkpoint(run_dir: Path, device: str = "cpu") -> dict | None:

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 _MIX = np.uint64(0x9E3779B97F4A7C15)  # an odd 64-bit constant (golden ratio) for multiplicative hashing
+_MIX2 = np.uint64(0xBF58476D1CE4E5B9)  # a second one (splitmix64's) for the action key
+_ONE, _SHIFT = np.uint64(1), np.uint64(31)
 
 
 @dataclass
@@ -50,7 +52,7 @@ class HashedMemory:
             raise ValueError(f"memory bits: expected 1..62, got {bits}")
         rng = np.random.default_rng(seed)
         self.proj = rng.standard_normal((obs_dim, bits)).astype(np.float32)
-        self.powers = (np.uint64(1) << np.arange(bits, dtype=np.uint64))
+        self._powers = np.int64(1) << np.arange(bits, dtype=np.int64)
         self.size = int(size)
         self.obs_scale = float(obs_scale)
         self.table = np.zeros((len(self.FIELDS), self.size), dtype=np.float64)
@@ -64,12 +66,12 @@ class HashedMemory:
 
     # ---- keys ------------------------------------------------------------------------------
     def codes(self, obs: np.ndarray) -> np.ndarray:
-        """SimHash codes ``[B]`` (uint64) of a batch of observations."""
+        """SimHash codes ``[B]`` (uint64) of a batch of observations: bit i is sign(x . proj[:, i])."""
         x = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
         if self.obs_scale != 1.0:
             x = x * np.float32(self.obs_scale)
         bits = (x @ self.proj) > 0
-        return (bits.astype(np.uint64) * self.powers).sum(axis=1, dtype=np.uint64)
+        return (bits @ self._powers).astype(np.uint64)       # sum_i bit_i 2^i (int64: bits <= 62)
 
     def action_keys(self, actions: np.ndarray) -> np.ndarray:
         """Integer action keys: a discrete action is its own key; a continuous one its bin pattern."""
@@ -82,39 +84,41 @@ class HashedMemory:
         return (bins * radix).sum(-1).astype(np.uint64)
 
     def slots(self, codes: np.ndarray, action_keys: np.ndarray) -> np.ndarray:
-        """Slot index of each (code, action key); shapes broadcast."""
-        with np.errstate(over="ignore"):
-            h = (codes * _MIX) ^ (action_keys + np.uint64(1)) * np.uint64(0xBF58476D1CE4E5B9)
-            h ^= h >> np.uint64(31)
-        return (h % np.uint64(self.size)).astype(np.int64)
+        """Slot index of each (code, action key); shapes broadcast (pass arrays: uint64 array
+        arithmetic wraps around silently, which is what the multiplicative hash wants)."""
+        h = (np.asarray(codes, dtype=np.uint64) * _MIX) ^ ((np.asarray(action_keys, dtype=np.uint64) + _ONE) * _MIX2)
+        h ^= h >> _SHIFT
+        return (h % np.uint64(self.size)).astype(np.intp)
 
     # ---- update ----------------------------------------------------------------------------
     def update(self, obs: np.ndarray, actions: np.ndarray, delta: np.ndarray, progress: np.ndarray,
                violation: np.ndarray, next_qvar: np.ndarray | None = None) -> None:
         """Absorb a batch of transitions.  Repeated keys in one batch are merged exactly (Chan)."""
         idx = self.slots(self.codes(obs), self.action_keys(actions))
-        vals = np.stack([np.asarray(delta, np.float64), np.asarray(progress, np.float64),
-                         np.asarray(violation, np.float64),
-                         np.zeros(len(idx)) if next_qvar is None else np.asarray(next_qvar, np.float64)])
         uniq, inv, n_b = np.unique(idx, return_inverse=True, return_counts=True)
+        k = len(uniq)
         n_b = n_b.astype(np.float64)
-        sums = np.zeros((4, len(uniq)))
-        for row in range(4):
-            np.add.at(sums[row], inv, vals[row])
-        means_b = sums / n_b
-        d_dev = vals[0] - means_b[0][inv]
-        m2_b = np.zeros(len(uniq))
-        np.add.at(m2_b, inv, d_dev ** 2)
+
+        def batch_mean(values):                       # per-key mean over this batch
+            return np.bincount(inv, weights=np.asarray(values, np.float64), minlength=k) / n_b
+
+        d = np.asarray(delta, np.float64)
+        mean_d = batch_mean(d)
+        m2_b = np.bincount(inv, weights=(d - mean_d[inv]) ** 2, minlength=k)
 
         t = self.table
-        n_a = t[0, uniq]
+        old = t[:, uniq]                              # [6, k]: one gather here, one scatter below
+        n_a = old[0]
         n = n_a + n_b
-        diff = means_b[0] - t[1, uniq]
-        t[2, uniq] = t[2, uniq] + m2_b + diff ** 2 * n_a * n_b / n
-        t[1, uniq] = t[1, uniq] + diff * n_b / n
-        for field, row in ((3, 1), (4, 2), (5, 3)):
-            t[field, uniq] = t[field, uniq] + (means_b[row] - t[field, uniq]) * n_b / n
-        t[0, uniq] = n
+        diff = mean_d - old[1]
+        new = np.empty_like(old)
+        new[0] = n
+        new[1] = old[1] + diff * n_b / n
+        new[2] = old[2] + m2_b + diff ** 2 * n_a * n_b / n
+        for row, values in ((3, progress), (4, violation), (5, next_qvar)):
+            mean_v = 0.0 if values is None else batch_mean(values)
+            new[row] = old[row] + (mean_v - old[row]) * n_b / n
+        t[:, uniq] = new
 
     # ---- query -----------------------------------------------------------------------------
     def query(self, obs: np.ndarray, actions: np.ndarray) -> SlotStats:
@@ -129,7 +133,7 @@ class HashedMemory:
         idx = self.slots(codes, keys)                                        # [B, A]
         rows = self.table[:, idx]                                            # [6, B, A]
         count = rows[0]
-        var = np.where(count > 1, rows[2] / np.maximum(count, 1), 0.0)
+        var = np.where(count > 1, rows[2] / np.maximum(count, 1.0), 0.0)
         return SlotStats(count=count, delta_mean=rows[1], delta_var=var, progress=rows[3],
                          violation=rows[4], next_qvar=rows[5])
 

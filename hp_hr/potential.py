@@ -89,14 +89,17 @@ class PredicateWrapper(gym.Wrapper):
         n = len(predicates.names)
         self.alpha = check_simplex(alpha, n, "alpha") if alpha is not None else (
             np.full(n, 1.0 / n) if n else np.zeros(0))
+        self._psi_shape = (n,)
 
     def _annotate(self, obs: Any, info: dict, action: Any = None, stepped: bool = False) -> dict:
         info = dict(info)
         psi = np.asarray(self.predicates.psi(self.env, obs, info), dtype=np.float64)
-        if psi.shape != (len(self.alpha),) or not np.all((psi >= 0.0) & (psi <= 1.0)):
+        # the range check on a Python list: a few J values, where numpy's per-call cost dominates
+        # (this runs on every env step of every run; bench/overhead.py). NaN fails it as it should.
+        if psi.shape != self._psi_shape or not all(0.0 <= v <= 1.0 for v in psi.tolist()):
             self._bad_psi(psi)
         info["psi"] = psi
-        info["phi"] = float(psi @ self.alpha) if psi.size else 0.0
+        info["phi"] = float(psi.dot(self.alpha)) if psi.size else 0.0
         info["violation"] = bool(self.predicates.violation(self.env, obs, info, action)) if stepped else False
         if self.predicates.has_lookahead:
             la = self.predicates.lookahead(self.env)

@@ -36,8 +36,6 @@ import io
 import json
 import math
 import warnings
-import os
-import tempfile
 from collections import defaultdict
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -47,6 +45,7 @@ import numpy as np
 from hp_hr import endpoints as ep
 from hp_hr import stats as st
 from hp_hr.cli import UsageError
+from hp_hr.runlog import atomic_write
 
 DOMAIN_TABLES = (("atari", "3a", "Atari-RAM"), ("grid", "3b", "Grid/Planning"), ("box2d", "3c", "Continuous"),
                  ("procgen", "3d", "Procgen"))
@@ -58,24 +57,8 @@ ENDPOINTS = ("steps_to_80", "final_score", "stability")
 # Atomic output
 # --------------------------------------------------------------------------------------------
 
-def _atomic(path: Path, write) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_text(path: Path, text: str) -> None:
-    _atomic(path, lambda fh: fh.write(text.encode()))
+    atomic_write(path, lambda fh: fh.write(text.encode()))
 
 
 def write_csv(path: Path, rows: Sequence[dict], columns: Sequence[str] | None = None) -> None:
@@ -117,7 +100,7 @@ def markdown(rows: Sequence[dict], columns: Sequence[str], digits: dict[str, int
 
 
 def _save_fig(fig, path: Path) -> None:
-    _atomic(path, lambda fh: fig.savefig(fh, format="png", dpi=110, bbox_inches="tight"))
+    atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=110, bbox_inches="tight"))
 
 
 # --------------------------------------------------------------------------------------------

@@ -40,13 +40,15 @@ TRAIN_FIELDS = ("step", "episode_return", "episode_length", "sps")
 EVAL_SEED_OFFSET = 10_000
 
 
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write JSON to a temporary file in the same folder, fsync it, then rename it into place."""
+def atomic_write(path: Path, write: Callable[[Any], Any]) -> Path:
+    """Write a file all at once or not at all: ``write(fh)`` fills a temporary binary file in the
+    same folder, which is fsynced and renamed into place; on any error the target is untouched."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=2, sort_keys=True, default=str)
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -54,6 +56,13 @@ def write_json_atomic(path: Path, obj: Any) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    return path
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """JSON (indented, sorted keys) written with ``atomic_write``."""
+    text = json.dumps(obj, indent=2, sort_keys=True, default=str)
+    atomic_write(path, lambda fh: fh.write(text.encode()))
 
 
 def versions() -> dict[str, str]:
@@ -110,10 +119,7 @@ class CsvLog:
         keep = [rows[0]] + [r for r in rows[1:] if len(r) == len(rows[0]) and int(r[0]) <= step]
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerows(keep)
-        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix="." + self.path.name, suffix=".tmp")
-        with os.fdopen(fd, "w", newline="") as out:
-            out.write(buf.getvalue())
-        os.replace(tmp, self.path)
+        atomic_write(self.path, lambda fh: fh.write(buf.getvalue().encode()))
         self.fh = open(self.path, "a", newline="")
 
     def close(self) -> None:

@@ -41,11 +41,12 @@ def raw_subscores(stats: SlotStats, advantage: np.ndarray, eta: float = 1.0, kap
         progress = la_reward + np.maximum(la_phi - np.asarray(phi_s, dtype=np.float64)[:, None], 0.0)
     else:
         progress = stats.progress
-    sama = -var_delta - eta * violation
-    dana = progress
-    bheda = 1.0 / np.sqrt(stats.count + 1.0) + stats.next_qvar
-    danda = np.asarray(advantage, dtype=np.float64) - kappa * var_delta
-    return np.stack([sama, dana, bheda, danda], axis=-1)
+    raw = np.empty(var_delta.shape + (4,))               # filled in place (no np.stack: this runs per step)
+    raw[..., 0] = -var_delta - eta * violation              # sama
+    raw[..., 1] = progress                                  # dana
+    raw[..., 2] = 1.0 / np.sqrt(stats.count + 1.0) + stats.next_qvar    # bheda
+    raw[..., 3] = np.asarray(advantage, dtype=np.float64) - kappa * var_delta   # danda
+    return raw
 
 
 def lookahead_from_info(info: dict, n_actions: int, num_envs: int):
