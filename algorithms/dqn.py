@@ -85,7 +85,7 @@ from hp_hr.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_ou
                               env_state, load_checkpoint, rng_state, save_checkpoint, set_env_state,
                               set_rng_state)
 from hp_hr.cli import CommonArgs, UsageError, arg
-from hp_hr.envs import make_vector_env, real_next_obs
+from hp_hr.envs import action_names, make_vector_env, real_next_obs
 from hp_hr.hooks import PriorHook
 from hp_hr.networks import encoder, layer_init
 from hp_hr.potential import PredicateWrapper, final_info_field, next_potential, shaped_reward, vector_phi
@@ -351,9 +351,7 @@ def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
 
     # ---- not in Alg. 1: the audit trail of Sec. III-D (decisions of sub-env 0, shaped rewards) ----
     first = envs.envs[0]
-    action_names = (list(first.unwrapped.get_action_meanings()) if hasattr(first.unwrapped, "get_action_meanings")
-                    else [str(a) for a in range(n_act)])
-    audit = AuditLog(run.dir, args.total_steps, hook.prior if use_hp else None, action_names, task.predicate_names,
+    audit = AuditLog(run.dir, args.total_steps, hook.prior if use_hp else None, action_names(first), task.predicate_names,
                      first.alpha if isinstance(first, PredicateWrapper) else (), args.gamma, args.lam,
                      max_records=args.audit_records, enabled=args.audit and (use_hp or args.lam != 0),
                      resume=run.resuming)

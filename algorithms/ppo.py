@@ -60,7 +60,7 @@ from hp_hr.audit import AuditLog
 from hp_hr.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_output_dir, check_parameters,
                               env_state, load_checkpoint, rng_state, save_checkpoint, set_env_state, set_rng_state)
 from hp_hr.cli import CommonArgs, UsageError, arg
-from hp_hr.envs import final_info_field, make_vector_env, real_next_obs
+from hp_hr.envs import action_names, final_info_field, make_vector_env, real_next_obs
 from hp_hr.networks import encoder, layer_init
 from hp_hr.potential import next_potential, shaped_reward, vector_phi
 from hp_hr.prior import kl_biased_vs_base
@@ -426,13 +426,7 @@ class Audit:
     def __init__(self, args, run: Run, task, envs, hook, candidates: int = 0):
         self.hook = hook
         self.names = tuple(task.predicate_names)
-        base = envs.envs[0].unwrapped
-        if candidates:
-            actions = [f"candidate {k}" for k in range(candidates)]
-        elif hasattr(base, "get_action_meanings"):
-            actions = list(base.get_action_meanings())
-        else:
-            actions = [str(a) for a in range(int(envs.single_action_space.n))]
+        actions = [f"candidate {k}" for k in range(candidates)] if candidates else action_names(envs.envs[0])
         on = args.audit and (hook is not None or args.lam != 0)
         # a resumed run appends to its audit.jsonl; ``load_state_dict`` cuts what followed the checkpoint
         self.log = AuditLog(run.dir, args.total_steps, hook.prior if hook is not None else None, actions,

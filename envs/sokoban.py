@@ -277,6 +277,10 @@ class SokobanEnv(gym.Env):
         self.boxes, self.player, self.solution = level.boxes, level.player, level.solution
         return self._obs(), self._info()
 
+    def get_action_meanings(self) -> list[str]:
+        """Names of the five actions, in order (read by the audit trail)."""
+        return ["noop", "up", "down", "left", "right"]
+
     def step(self, action):
         if not self.action_space.contains(action):
             raise ValueError(f"invalid action {action!r}; expected an int in [0, 5)")

@@ -39,3 +39,17 @@ def real_next_obs(next_obs: np.ndarray, info: dict, done: np.ndarray) -> np.ndar
     for i in np.nonzero(done & np.asarray(info["_final_obs"], dtype=bool))[0]:
         out[i] = info["final_obs"][i]
     return out
+
+
+def action_names(env: gym.Env) -> list[str]:
+    """Readable names of a discrete env's actions, for the audit trail: the env's own
+    ``get_action_meanings()`` (ALE, our Sokoban), MiniGrid's ``actions`` enum, else the numbers."""
+    base = env.unwrapped
+    n = int(env.action_space.n)
+    if hasattr(base, "get_action_meanings"):
+        return [str(a) for a in base.get_action_meanings()][:n]
+    actions = getattr(base, "actions", None)
+    if actions is not None and hasattr(actions, "__members__"):
+        by_value = {int(m.value): name for name, m in actions.__members__.items()}
+        return [by_value.get(i, str(i)) for i in range(n)]
+    return [str(a) for a in range(n)]
