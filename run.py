@@ -126,9 +126,10 @@ def main(argv: list[str] | None = None) -> int:
             module.validate(args, task)
     except (TaskError, UsageError) as exc:
         usage_exit(str(exc))
+    from hp_hr.potential import PredicateError
     try:
         summary = module.train(args, task)
-    except UsageError as exc:          # refused at start (e.g. a resume with other settings)
+    except (UsageError, PredicateError) as exc:   # refused at start, or predicates that break Sec. III-B
         usage_exit(str(exc))
     folder = summary.get("run_dir", "")
     print(f"{args.algo} on {task.name}, seed {args.seed}: final score {summary['final_score']} "

@@ -23,6 +23,10 @@ import gymnasium as gym
 import numpy as np
 
 
+class PredicateError(ValueError):
+    """A task's (or a user's) predicate set broke its contract: wrong shape, or a value outside [0, 1]."""
+
+
 def check_simplex(values: Sequence[float], length: int, name: str) -> np.ndarray:
     """Return ``values`` as a float64 array after checking it lies on the simplex.
 
@@ -113,10 +117,10 @@ class PredicateWrapper(gym.Wrapper):
     def _bad_psi(self, psi: np.ndarray) -> None:
         names = self.predicates.names
         if psi.shape != (len(names),):
-            raise ValueError(f"predicates {type(self.predicates).__name__}: psi returned shape {psi.shape},"
+            raise PredicateError(f"predicates {type(self.predicates).__name__}: psi returned shape {psi.shape},"
                              f" expected ({len(names)},) for {names}")
         bad = [f"{n}={v!r}" for n, v in zip(names, psi.tolist()) if not 0.0 <= v <= 1.0]
-        raise ValueError(f"predicates {type(self.predicates).__name__}: every psi_j must lie in [0, 1]"
+        raise PredicateError(f"predicates {type(self.predicates).__name__}: every psi_j must lie in [0, 1]"
                          f" (Sec. III-B); got {', '.join(bad)}")
 
     def reset(self, **kwargs):

@@ -122,3 +122,14 @@ def test_corrupt_inverts_a_seeded_subset_and_is_recorded():
             resolve_task(CommonArgs(env="CartPole-v1", corrupt=bad), clean)
     with pytest.raises(UsageError, match="no predicates"):
         resolve_task(CommonArgs(env="Acrobot-v1", corrupt=0.25), get_task("Acrobot-v1"))
+
+
+def test_predicates_outside_unit_interval_exit_2_with_one_line(tmp_path, capsys):
+    _needs("algorithms.ppo")
+    bad = tmp_path / "bad_predicates.py"
+    bad.write_text("import numpy as np\nfrom hp_hr.potential import PredicateSet\n\n"
+                   "class Bad(PredicateSet):\n    names = ('calm',)\n\n"
+                   "    def psi(self, env, obs, info):\n        return np.array([1.5])\n")
+    code, err = _exit(["--algo", "h-ppo", "--env", "CartPole-v1", "--predicates", f"{bad}:Bad",
+                       "--total-steps", "4096", "--out", str(tmp_path / "runs"), "--quiet"], capsys)
+    assert code == 2 and len(err) == 1 and "calm=1.5" in err[0] and "[0, 1]" in err[0]

@@ -4,7 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from hp_hr.potential import (PredicateSet, PredicateWrapper, check_simplex, next_potential,
+from hp_hr.potential import (PredicateError, PredicateSet, PredicateWrapper, check_simplex, next_potential,
                              phi_increments, shaped_reward)
 
 
@@ -147,5 +147,5 @@ class _OutOfRange(PredicateSet):
 
 def test_predicate_outside_unit_interval_is_named():
     env = PredicateWrapper(gym.make("CartPole-v1"), _OutOfRange())
-    with pytest.raises(ValueError, match=r"broken=1\.5"):
+    with pytest.raises(PredicateError, match=r"broken=1\.5"):
         env.reset(seed=0)
