@@ -132,7 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, PredicateError) as exc:   # refused at start, or predicates that break Sec. III-B
         usage_exit(str(exc))
     folder = summary.get("run_dir", "")
-    print(f"{args.algo} on {task.name}, seed {args.seed}: final score {summary['final_score']} "
+    score = summary["final_score"]
+    score = f"{score:.2f}" if isinstance(score, float) else str(score)
+    print(f"{args.algo} on {task.name}, seed {args.seed}: final score {score} "
           f"after {summary['budget_used']} steps ({summary['wall_s']:.1f} s); run folder: {folder}")
     return 0 if summary.get("status") == "finished" else 1
 
