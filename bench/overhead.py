@@ -1,0 +1,132 @@
+#!/usr/bin/env python
+"""The HP/HR overhead: wall-clock of each base algorithm against its H-variant (issue 8, item 2).
+
+    python bench/overhead.py                      # every pair below, 3 A/B pairs each
+    python bench/overhead.py --cases dqn-CartPole --pairs 5
+    python bench/overhead.py --profile            # also cProfile one H-run per case: where the time goes
+    python bench/overhead.py --smoke              # tiny budgets: checks that the script starts
+
+Pairs: dqn/h-dqn, a2c/h-a2c, ppo/h-ppo on CartPole-v1 (no lookahead) and MiniGrid-DoorKey-5x5
+(lookahead: the task's exact model predicts every action's reward, Phi and violation), sac/h-sac on
+Pendulum-v1 (no lookahead; SAC has no discrete lookahead task).  Same seed and budget; base and
+H-variant alternate A B A B; overhead = time(H) / time(base) - 1, median and range over the pairs.
+The goal (the paper's figure, Sec. IV-H): <= 5 % with lookahead, <= 3 % without.
+
+Timed as in bench/throughput.py: CPU time of ``train`` in this process minus evaluation (the
+wall-clock ratio is printed beside it; on a shared machine the CPU-time one is the steady figure) (evaluated only at
+step 0 and at the end, one episode).  Both sides step the same probed envs (the predicate wrapper
+runs for base runs too, since every run logs Phi): what differs is exactly the hooks -- HP's
+sub-scores, the prior, the hashed memory's updates and the shaping term.  The wrapper's own cost
+(and the lookahead's) is measured by bench/env_speed.py.
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import os
+import pstats
+import sys
+import tempfile
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")      # before numpy loads its BLAS: one thread
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import numpy as np  # noqa: E402
+from throughput import median_range, our_run_args, print_machine, run_ours  # noqa: E402
+
+# name -> (base algorithm, task, budget, smoke budget, our extra flags)
+CASES = {
+    "dqn-CartPole": ("dqn", "CartPole-v1", 15_000, 300, ["--learning-starts", "2000"]),
+    "dqn-DoorKey5": ("dqn", "MiniGrid-DoorKey-5x5", 6_000, 200, ["--learning-starts", "1000"]),
+    "a2c-CartPole": ("a2c", "CartPole-v1", 40_000, 400, []),
+    "a2c-DoorKey5": ("a2c", "MiniGrid-DoorKey-5x5", 8_000, 200, []),
+    "ppo-CartPole": ("ppo", "CartPole-v1", 16 * 2048, 256, []),
+    "ppo-DoorKey5": ("ppo", "MiniGrid-DoorKey-5x5", 4 * 2048, 256, []),
+    "sac-Pendulum": ("sac", "Pendulum-v1", 7_000, 300, ["--learning-starts", "2000"]),
+}
+SMOKE_EXTRA = {"dqn": ["--learning-starts", "100"], "sac": ["--learning-starts", "100"],
+               "ppo": ["--num-envs", "4", "--steps-per-update", "128"]}
+
+
+def profile_h_run(algo: str, env: str, steps: int, extra: list[str], out: str, top: int = 18) -> str:
+    """cProfile one H-variant run; the functions of hp_hr/ and algorithms/ by own time."""
+    module, args, task = our_run_args(algo, env, 0, steps, extra, out)
+    prof = cProfile.Profile()
+    prof.enable()
+    module.train(args, task)
+    prof.disable()
+    stats = pstats.Stats(prof)
+    total = stats.total_tt
+    rows = []
+    for (file, line, fn), (cc, nc, tt, ct, callers) in stats.stats.items():
+        rows.append((tt, ct, nc, f"{os.path.relpath(file) if file.startswith('/') else file}:{line}({fn})"))
+    hooks = sum(ct for tt, ct, nc, name in rows
+                if name.startswith("hp_hr/hooks.py") and ("(scores)" in name or "(observe)" in name))
+    buf = io.StringIO()
+    buf.write(f"  profile of {algo} on {env}, {steps} steps: total {total:.2f} s; PriorHook.scores+observe "
+              f"cumulative {hooks:.2f} s ({100 * hooks / total:.1f} %)\n")
+    buf.write(f"  {'own s':>7} {'cum s':>7} {'calls':>8}  function\n")
+    for tt, ct, nc, name in sorted(rows, reverse=True)[:top]:
+        buf.write(f"  {tt:>7.2f} {ct:>7.2f} {nc:>8}  {name}\n")
+    return buf.getvalue()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, from {', '.join(CASES)}")
+    p.add_argument("--pairs", type=int, default=3, help="A/B pairs per case")
+    p.add_argument("--scale", type=float, default=1.0, help="multiply every budget")
+    p.add_argument("--profile", action="store_true", help="cProfile one H-run per case and print the hot spots")
+    p.add_argument("--json", default="", help="also write the figures to this JSON file")
+    p.add_argument("--smoke", action="store_true", help="tiny budgets, one pair: checks the script starts")
+    a = p.parse_args(argv)
+    names = [c for c in a.cases.split(",") if c]
+    for c in names:
+        if c not in CASES:
+            p.error(f"--cases: unknown case {c!r}; choose from {', '.join(CASES)}")
+    if a.smoke:
+        a.pairs, names = 1, [c for c in names if "DoorKey" not in c]
+    m = print_machine("HP/HR overhead: base vs H-variant, training wall-clock (alternating A B A B)")
+    print("# seconds of CPU time of the process (time.process_time, robust to other jobs); wall-clock beside it")
+    print(f"{'case':<14} {'lookahead':>9} {'steps':>7} {'base s':>7} {'H s':>7} {'overhead % CPU median [range]':>30}"
+          f" {'overhead % wall median [range]':>31}")
+    results = {"machine": m, "cases": {}}
+    with tempfile.TemporaryDirectory(prefix="hphr-overhead-") as out:
+        for name in names:
+            algo, env, steps, smoke_steps, extra = CASES[name]
+            if a.smoke:
+                steps, extra = smoke_steps, SMOKE_EXTRA.get(algo, [])
+            else:
+                steps = int(steps * a.scale)
+            base_t, h_t, base_w, h_w = [], [], [], []
+            if not a.smoke:       # not timed: first-call set-up and lazy imports of both sides
+                for algo_name in (algo, "h-" + algo):
+                    run_ours(algo_name, env, 0, smoke_steps, SMOKE_EXTRA.get(algo, []), out)
+            for pair in range(a.pairs):
+                b = run_ours(algo, env, 0, steps, extra, out)
+                h = run_ours("h-" + algo, env, 0, steps, extra, out)
+                base_t.append(b["cpu_seconds"]); h_t.append(h["cpu_seconds"])
+                base_w.append(b["seconds"]); h_w.append(h["seconds"])
+            over = 100 * (np.array(h_t) / np.array(base_t) - 1)
+            over_w = 100 * (np.array(h_w) / np.array(base_w) - 1)
+            from predicates.registry import get_task
+            la = "yes" if get_task(env).has_lookahead else "no"
+            print(f"{name:<14} {la:>9} {steps:>7,} {np.median(base_t):>7.2f} {np.median(h_t):>7.2f} "
+                  f"{median_range(over):>30} {median_range(over_w):>31}")
+            sys.stdout.flush()
+            results["cases"][name] = {"steps": steps, "lookahead": la, "base_cpu_s": base_t, "h_cpu_s": h_t,
+                                      "base_wall_s": base_w, "h_wall_s": h_w, "overhead_cpu_pct": over.tolist(),
+                                      "overhead_wall_pct": over_w.tolist()}
+            if a.profile:
+                print(profile_h_run("h-" + algo, env, steps, extra, out))
+    print(f"# load average at the end {[round(x, 2) for x in os.getloadavg()]}")
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""The benchmark scripts start and print their tables (issue 8): each runs with ``--smoke``.
+
+The benchmarks themselves are not part of the suite (they take minutes and measure the machine);
+these checks only catch a script that no longer runs, e.g. after an algorithm's ``Args`` changed
+and the SB3 mapping in bench/throughput.py no longer matches.  Tiny budgets: < 40 s together.
+"""
+import importlib.util
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+HAS_SB3 = importlib.util.find_spec("stable_baselines3") is not None
+
+
+def run_script(name: str) -> str:
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "bench", name), "--smoke"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return proc.stdout
+
+
+def table_rows(out: str) -> list[list[str]]:
+    """The printed table's data rows (not the '#' header lines nor the column titles)."""
+    lines = [ln for ln in out.splitlines() if ln.strip() and not ln.startswith("#")]
+    return [ln.split() for ln in lines[1:]]
+
+
+@pytest.mark.skipif(not HAS_SB3, reason="stable-baselines3 is a benchmark-only dependency (requirements-bench.txt)")
+def test_throughput_smoke_prints_a_ratio_per_case():
+    rows = table_rows(run_script("throughput.py"))
+    assert [r[0] for r in rows] == ["ppo-CartPole", "dqn-CartPole", "sac-Pendulum"]
+    for r in rows:
+        ours, sb3, ratio = (float(x.replace(",", "")) for x in (r[2], r[3], r[4]))
+        assert ours > 0 and sb3 > 0 and ratio == pytest.approx(ours / sb3, rel=0.02)
+
+
+def test_overhead_smoke_prints_every_pair_without_lookahead():
+    rows = table_rows(run_script("overhead.py"))
+    assert [r[0] for r in rows] == ["dqn-CartPole", "a2c-CartPole", "ppo-CartPole", "sac-Pendulum"]
+    assert all(r[1] == "no" and float(r[3]) > 0 and float(r[4]) > 0 for r in rows)
+
+
+@pytest.mark.skipif(not HAS_SB3, reason="stable-baselines3 is a benchmark-only dependency (requirements-bench.txt)")
+def test_parity_smoke_evaluates_both_sides():
+    rows = table_rows(run_script("parity.py"))
+    assert [r[0] for r in rows] == ["ppo-CartPole", "dqn-CartPole", "a2c-CartPole", "sac-Pendulum"]
+    for r in rows:
+        assert "spread" in " ".join(r)
+
+
+def test_memory_smoke_reports_a_peak_rss():
+    rows = table_rows(run_script("memory.py"))
+    assert rows and rows[0][0] == "dqn-Pong-RAM-full"
+    assert float(rows[0][3].replace(",", "")) > 50          # MiB: python + torch alone exceed this
