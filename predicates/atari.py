@@ -71,7 +71,7 @@ class AtariPredicates(PredicateSet):
     pos_bytes: tuple[int, ...] = ()
 
     def reset(self, env, obs, info):
-        ram = ram_of(env)
+        ram = self._ram = ram_of(env)
         self._lives0 = max(lives_of(env), 1)
         self._lives = lives_of(env)
         self._life_lost = False
@@ -84,16 +84,16 @@ class AtariPredicates(PredicateSet):
         """Per-game per-episode state (overridden where needed)."""
 
     def observe_step(self, env, obs, info, action):
-        ram = ram_of(env)
+        ram = self._ram = ram_of(env)            # read once per step; psi() reuses it
         lives = lives_of(env)
         self._life_lost = self._lost_life(ram, lives)
         self._lives = lives
         score = ram[list(self.score_bytes)]
-        if np.any(score != self._score):
+        if not np.array_equal(score, self._score):
             self._keys.clear()
             self._repeat.clear()
-        self._score = score.copy()
-        key = (tuple(int(v) for v in ram[list(self.pos_bytes)]), int(np.asarray(action)))
+        self._score = score
+        key = (tuple(ram[list(self.pos_bytes)].tolist()), int(action))
         self._repeat.append(key in self._keys)
         self._keys.append(key)
         if len(self._keys) > LOOP_WINDOW:
@@ -118,7 +118,8 @@ class AtariPredicates(PredicateSet):
         return bool(self._life_lost)
 
     def psi(self, env, obs, info):
-        return np.clip(np.asarray(self.game_psi(ram_of(env)) + [self.no_loop()], dtype=np.float64), 0.0, 1.0)
+        values = self.game_psi(self._ram) + [self.no_loop()]
+        return np.array([min(1.0, max(0.0, float(v))) for v in values])
 
     def game_psi(self, ram: np.ndarray) -> list[float]:
         raise NotImplementedError
