@@ -15,6 +15,9 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
 
 from algorithms.dqn import ReplayBuffer  # noqa: E402
 from predicates.registry import get_task  # noqa: E402

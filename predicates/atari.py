@@ -8,9 +8,9 @@ evaluation envs are built without the clip.
 Budgets (Sec. IV-E / V-C): 10 M emulator frames = 2.5 M agent steps at frame-skip 4; evaluation
 every 100 k frames = 25 k agent steps, 20 deterministic episodes.
 
-Predicates (Sec. III-B lists, for this family, the normalised score margin, the fraction of bricks
-cleared, alien coverage, the pellet fraction, key/door subgoal flags, survival/room progress and a
-"no useless action loop" predicate).  Every psi_j below reads RAM; each docstring names its bytes.
+Predicates (the Atari examples of Sec. III-B): a score margin for Pong, bricks cleared for Breakout,
+aliens destroyed for SpaceInvaders, pellets eaten for MsPacman, the key and door flags and the rooms
+reached for Montezuma, the lives left in every game, and the loop predicate below.  Every psi_j below reads RAM; each docstring names its bytes.
 Addresses were checked by driving the games (``tests/test_tasks.py`` repeats the check):
 
 ==============  =========================================================================
