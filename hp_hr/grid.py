@@ -673,6 +673,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError("--tune: give the H-variants and tasks to tune, e.g. --algo h-ppo --env CartPole-v1")
         for n in notes:
             print(n)
+        if ns.dry_run:       # the H-variants' beta0 x lambda grid on the held-out seeds
+            for h_algo in h_algos:
+                for task in tasks:
+                    for j in tune_jobs(h_algo, task, passthrough):
+                        print(" ".join(j.command((Path(ns.out) / "tune").resolve(), ns.entry)))
+            return 0
         return run_tuning(h_algos, tasks, passthrough, Path(ns.out) / "tune", ns.workers, ns.backend,
                           ns.ray_address, Path(ns.entry), argv, base_knobs=parse_knobs(ns.tune_base))
     if ns.protocol:

@@ -343,3 +343,14 @@ def test_corrupted_cartpole_potential_through_the_wrapper():
     flipped = np.isclose(info_b["psi"], 1 - info_c["psi"])
     assert flipped.sum() == 1 and np.isclose(info_b["psi"][~flipped], info_c["psi"][~flipped]).all()
     assert 0.0 <= info_b["phi"] <= 1.0
+
+
+def test_tune_dry_run_lists_the_grid_on_held_out_seeds_and_runs_nothing(tmp_path, capsys):
+    assert grid.main(["--algo", "ppo,h-ppo", "--env", "CartPole-v1", "--tune", "--dry-run",
+                      "--out", str(tmp_path)]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "run.py" in ln]
+    h_runs = [ln for ln in lines if "--algo h-ppo" in ln]
+    assert len(h_runs) == 4 * 4 * 2                 # beta0 x lambda grid x 2 held-out seeds
+    assert len(lines) - len(h_runs) == 2            # and the baseline on the same seeds
+    assert all("--seed 1 " in ln or "--seed 2 " in ln for ln in lines)
+    assert not any(tmp_path.iterdir())
