@@ -133,7 +133,7 @@ class HashedMemory:
         idx = self.slots(codes, keys)                                        # [B, A]
         rows = self.table[:, idx]                                            # [6, B, A]
         count = rows[0]
-        var = np.where(count > 1, rows[2] / np.maximum(count, 1.0), 0.0)
+        var = rows[2] / np.maximum(count, 1.0)        # M2 is exactly 0 while count <= 1: variance 0 there
         return SlotStats(count=count, delta_mean=rows[1], delta_var=var, progress=rows[3],
                          violation=rows[4], next_qvar=rows[5])
 
