@@ -245,12 +245,15 @@ def select_actions(q: torch.Tensor, hp: torch.Tensor | None, beta: float, eps: f
     random stream does not depend on Q or on HP."""
     explore = rng.random(q.shape[0]) < eps
     u = rng.random(q.shape[0])
-    # l.5: inverse-CDF draw from softmax(Q/tau + beta HP), vectorised over states
-    probs = torch.softmax(exploration_logits(q, hp, beta, tau), dim=-1).cpu().numpy()
-    sampled = np.minimum((np.cumsum(probs, axis=1) < u[:, None]).sum(axis=1), q.shape[1] - 1)
     # l.6: argmax_a [Q(s,a) + beta HP(s,a)]
-    greedy = (exploration_logits(q, hp, beta, 1.0)).argmax(dim=-1).cpu().numpy()
-    return np.where(explore, sampled, greedy)
+    actions = exploration_logits(q, hp, beta, 1.0).argmax(dim=-1).cpu().numpy()
+    if explore.any():
+        # l.5: inverse-CDF draw from softmax(Q/tau + beta HP), vectorised over states (skipped when
+        # no state explores: late in training, with epsilon at 0.05, that is most steps)
+        probs = torch.softmax(exploration_logits(q, hp, beta, tau), dim=-1).cpu().numpy()
+        sampled = np.minimum((np.cumsum(probs, axis=1) < u[:, None]).sum(axis=1), q.shape[1] - 1)
+        actions = np.where(explore, sampled, actions)
+    return actions
 
 
 def td_target(rewards: torch.Tensor, terminated: torch.Tensor, next_q: torch.Tensor, gamma: float) -> torch.Tensor:
