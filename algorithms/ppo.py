@@ -197,12 +197,13 @@ def policy_loss(new_logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tenso
 
 def value_loss(new_v: torch.Tensor, old_v: torch.Tensor, returns: torch.Tensor, clip: float,
                clipped: bool = True) -> torch.Tensor:
-    """0.5 E[(V - G)^2], or with clipping 0.5 E[max((V - G)^2, (V_old + clip(V - V_old) - G)^2)]."""
+    """L_V = E[(V - G)^2] (Alg. 2 l.9, no factor 1/2: the paper's value-loss coef 0.5 multiplies this),
+    or with clipping E[max((V - G)^2, (V_old + clip(V - V_old) - G)^2)]."""
     unclipped = (new_v - returns) ** 2
     if not clipped:
-        return 0.5 * unclipped.mean()
+        return unclipped.mean()
     v_clip = old_v + torch.clamp(new_v - old_v, -clip, clip)
-    return 0.5 * torch.max(unclipped, (v_clip - returns) ** 2).mean()
+    return torch.max(unclipped, (v_clip - returns) ** 2).mean()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -35,6 +35,8 @@ class PriorHook:
             self.candidates = np.arange(self.n_actions)
             self.memory = HashedMemory(obs_dim, bits=memory_bits, size=memory_size, seed=args.seed + 1,
                                        obs_scale=scale)
+            # the candidates' half of the slot hash, computed once (scores runs at every decision)
+            self._cand_mix = self.memory.action_mix(self.memory.action_keys(self.candidates)[None, :])
         else:
             self.n_actions = None
             self.candidates = None
@@ -45,8 +47,10 @@ class PriorHook:
             phi_s: np.ndarray | None = None, candidates: np.ndarray | None = None) -> np.ndarray:
         """Raw sub-scores ``[B, A, 4]`` for the candidate actions (all discrete actions by default,
         or per-state ``candidates [B, K, D]`` for continuous control)."""
-        cand = self.candidates if candidates is None else candidates
-        stats = self.memory.query(obs, cand)
+        if candidates is None:
+            stats = self.memory.query(obs, self.candidates, action_mix=self._cand_mix)
+        else:
+            stats = self.memory.query(obs, candidates)
         la = (None, None, None)
         if info is not None and candidates is None and "la_reward" in info:
             la = lookahead_from_info(info, self.n_actions, len(obs))
@@ -56,9 +60,7 @@ class PriorHook:
                phi_s: np.ndarray | None = None, candidates: np.ndarray | None = None,
                update: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """(HP ``[B, A]``, h_hat ``[B, A, 4]``) as float32 tensors on the learner's device."""
-        raw = torch.as_tensor(self.raw(obs, advantage, info, phi_s, candidates), dtype=torch.float32,
-                              device=self.device)
-        return self.prior(raw, update=update)
+        return self.prior(self.raw(obs, advantage, info, phi_s, candidates), update=update, device=self.device)
 
     def observe(self, obs: np.ndarray, actions: np.ndarray, delta: np.ndarray, reward: np.ndarray,
                 phi_s: np.ndarray, phi_next: np.ndarray, violation: np.ndarray,

@@ -54,6 +54,7 @@ class HashedMemory:
         self.proj = rng.standard_normal((obs_dim, bits)).astype(np.float32)
         self._powers = np.int64(1) << np.arange(bits, dtype=np.int64)
         self.size = int(size)
+        self._size_u64 = np.uint64(self.size)
         self.obs_scale = float(obs_scale)
         self.table = np.zeros((len(self.FIELDS), self.size), dtype=np.float64)
         self.action_bins = action_bins
@@ -71,7 +72,7 @@ class HashedMemory:
         if self.obs_scale != 1.0:
             x = x * np.float32(self.obs_scale)
         bits = (x @ self.proj) > 0
-        return (bits @ self._powers).astype(np.uint64)       # sum_i bit_i 2^i (int64: bits <= 62)
+        return np.dot(bits, self._powers).astype(np.uint64)  # sum_i bit_i 2^i (int64: bits <= 62)
 
     def action_keys(self, actions: np.ndarray) -> np.ndarray:
         """Integer action keys: a discrete action is its own key; a continuous one its bin pattern."""
@@ -83,12 +84,21 @@ class HashedMemory:
         radix = self.action_bins ** np.arange(bins.shape[-1], dtype=np.int64)
         return (bins * radix).sum(-1).astype(np.uint64)
 
-    def slots(self, codes: np.ndarray, action_keys: np.ndarray) -> np.ndarray:
+    @staticmethod
+    def action_mix(action_keys: np.ndarray) -> np.ndarray:
+        """The action's half of the slot hash (a caller with fixed candidates may compute it once)."""
+        return (np.asarray(action_keys, dtype=np.uint64) + _ONE) * _MIX2
+
+    def slots(self, codes: np.ndarray, action_keys: np.ndarray | None = None,
+              action_mix: np.ndarray | None = None) -> np.ndarray:
         """Slot index of each (code, action key); shapes broadcast (pass arrays: uint64 array
-        arithmetic wraps around silently, which is what the multiplicative hash wants)."""
-        h = (np.asarray(codes, dtype=np.uint64) * _MIX) ^ ((np.asarray(action_keys, dtype=np.uint64) + _ONE) * _MIX2)
+        arithmetic wraps around silently, which is what the multiplicative hash wants).
+        ``action_mix`` (from ``action_mix``) may replace ``action_keys``."""
+        if action_mix is None:
+            action_mix = self.action_mix(action_keys)
+        h = (np.asarray(codes, dtype=np.uint64) * _MIX) ^ action_mix
         h ^= h >> _SHIFT
-        return (h % np.uint64(self.size)).astype(np.intp)
+        return (h % self._size_u64).astype(np.intp)
 
     # ---- update ----------------------------------------------------------------------------
     def update(self, obs: np.ndarray, actions: np.ndarray, delta: np.ndarray, progress: np.ndarray,
@@ -121,16 +131,19 @@ class HashedMemory:
         t[:, uniq] = new
 
     # ---- query -----------------------------------------------------------------------------
-    def query(self, obs: np.ndarray, actions: np.ndarray) -> SlotStats:
+    def query(self, obs: np.ndarray, actions: np.ndarray | None,
+              action_mix: np.ndarray | None = None) -> SlotStats:
         """Statistics for every candidate action of every state.
 
         ``actions``: ``[A]`` (the same discrete candidates for all states, e.g. ``arange(n)``) or
-        ``[B, A, ...]`` per-state candidates (continuous: ``[B, K, D]``).
+        ``[B, A, ...]`` per-state candidates (continuous: ``[B, K, D]``).  A caller whose candidates
+        never change may pass ``action_mix = action_mix(action_keys(actions)[None])`` instead.
         """
         codes = self.codes(obs)[:, None]                                     # [B, 1]
-        keys = self.action_keys(actions)
-        keys = keys[None, :] if keys.ndim == 1 else keys                     # [B or 1, A]
-        idx = self.slots(codes, keys)                                        # [B, A]
+        if action_mix is None:
+            keys = self.action_keys(actions)
+            action_mix = self.action_mix(keys[None, :] if keys.ndim == 1 else keys)   # [B or 1, A]
+        idx = self.slots(codes, action_mix=action_mix)                       # [B, A]
         rows = self.table[:, idx]                                            # [6, B, A]
         count = rows[0]
         var = rows[2] / np.maximum(count, 1.0)        # M2 is exactly 0 while count <= 1: variance 0 there

@@ -51,7 +51,8 @@ class RunningNorm:
     """Per-component running mean and variance (Chan et al.'s parallel update), for the z-scores.
 
     ``update`` takes a batch ``[..., K]``; every entry counts as one sample of its component.
-    ``frozen`` stops updates (e.g. for evaluation or a replayed audit).
+    ``frozen`` stops updates (e.g. for evaluation or a replayed audit).  The arrays are updated in
+    place and ``std`` is kept current, because the prior calls this at every decision.
     """
 
     def __init__(self, k: int, eps: float = 1e-8):
@@ -60,6 +61,7 @@ class RunningNorm:
         self.count = 0.0
         self.eps = eps
         self.frozen = False
+        self._std = np.sqrt(self.var + eps)
 
     def update(self, x: np.ndarray) -> None:
         if self.frozen:
@@ -68,17 +70,23 @@ class RunningNorm:
         n = x.shape[0]
         if n == 0:
             return
-        b_mean, b_var = x.mean(axis=0), x.var(axis=0)
+        b_mean = x.sum(axis=0) / n
+        dev = x - b_mean
+        b_m2 = np.einsum("ij,ij->j", dev, dev)          # n * the batch variance
         tot = self.count + n
         delta = b_mean - self.mean
-        m2 = self.var * self.count + b_var * n + delta ** 2 * self.count * n / tot
-        self.mean = self.mean + delta * n / tot
-        self.var = m2 / tot
+        # M2 = M2_old + M2_batch + delta^2 n_old n / (n_old + n); var = M2 / (n_old + n)
+        self.var *= self.count
+        self.var += b_m2 + delta * delta * (self.count * n / tot)
+        self.var /= tot
+        self.mean += delta * (n / tot)
         self.count = tot
+        np.sqrt(self.var + self.eps, out=self._std)
 
     @property
     def std(self) -> np.ndarray:
-        return np.sqrt(self.var + self.eps)
+        """sqrt(var + eps), per component."""
+        return self._std
 
     def state_dict(self) -> dict:
         return {"mean": self.mean.tolist(), "var": self.var.tolist(), "count": self.count}
@@ -87,6 +95,7 @@ class RunningNorm:
         self.mean = np.asarray(d["mean"], dtype=np.float64)
         self.var = np.asarray(d["var"], dtype=np.float64)
         self.count = float(d["count"])
+        self._std = np.sqrt(self.var + self.eps)
 
 
 @dataclass
@@ -108,25 +117,34 @@ class HeuristicPrior:
         self.clip = clip
         self.norm = RunningNorm(len(COMPONENTS))
 
-    def normalise(self, raw: torch.Tensor, update: bool = True) -> torch.Tensor:
-        """h_hat = clip((h - mu) / sigma, -1, 1); ``raw`` is ``[B, A, K]``.
+    def normalise(self, raw, update: bool = True) -> np.ndarray:
+        """h_hat = clip((h - mu) / sigma, -1, 1), float64; ``raw`` is ``[B, A, K]`` (numpy or torch).
 
-        With ``update`` the running statistics first absorb this batch (online z-score).
+        With ``update`` the running statistics first absorb this batch (online z-score).  This runs
+        at every decision on arrays of a few dozen numbers, so it stays in numpy: a handful of
+        numpy calls cost a few microseconds where the same steps as torch ops cost ten times more.
         """
+        x = raw.detach().cpu().numpy() if isinstance(raw, torch.Tensor) else raw
+        x = np.asarray(x, dtype=np.float64)
         if update:
-            self.norm.update(raw.detach().cpu().numpy())
-        mu = torch.as_tensor(self.norm.mean, dtype=raw.dtype, device=raw.device)
-        sd = torch.as_tensor(self.norm.std, dtype=raw.dtype, device=raw.device)
-        return torch.clamp((raw - mu) / sd, -self.clip, self.clip)
+            self.norm.update(x)
+        h_hat = (x - self.norm.mean) / self.norm.std
+        return np.clip(h_hat, -self.clip, self.clip, out=h_hat)
 
-    def score(self, h_hat: torch.Tensor) -> torch.Tensor:
-        """HP(s, a) = sum_k w_k h_hat_k(s, a): ``[B, A, K] -> [B, A]``."""
-        return h_hat @ self.w_t.to(h_hat.device, h_hat.dtype)
+    def score(self, h_hat):
+        """HP(s, a) = sum_k w_k h_hat_k(s, a): ``[B, A, K] -> [B, A]`` (numpy or torch)."""
+        if isinstance(h_hat, torch.Tensor):
+            return h_hat @ self.w_t.to(h_hat.device, h_hat.dtype)
+        return h_hat @ self.w
 
-    def __call__(self, raw: torch.Tensor, update: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-        """(HP [B, A], h_hat [B, A, K]) from raw sub-scores."""
+    def __call__(self, raw, update: bool = True, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(HP [B, A], h_hat [B, A, K]) as float32 tensors from raw sub-scores (computed in float64;
+        on ``device``, by default the device of ``raw`` when it is a tensor, else the CPU)."""
+        if device is None:
+            device = raw.device if isinstance(raw, torch.Tensor) else "cpu"
         h_hat = self.normalise(raw, update)
-        return self.score(h_hat), h_hat
+        hp = torch.from_numpy(self.score(h_hat).astype(np.float32)).to(device)
+        return hp, torch.from_numpy(h_hat.astype(np.float32)).to(device)
 
     @staticmethod
     def bias_logits(logits: torch.Tensor, hp: torch.Tensor, beta: float) -> torch.Tensor:

@@ -54,8 +54,8 @@ def test_policy_and_value_loss_match_hand_computation():
     new_v, old_v, ret = torch.tensor([1.0, 3.0]), torch.tensor([0.5, 2.0]), torch.tensor([2.0, 2.0])
     # sample 1: unclipped (1-2)^2 = 1, clipped V = .5+.2 = .7 -> (.7-2)^2 = 1.69; max 1.69
     # sample 2: unclipped (3-2)^2 = 1, clipped V = 2.2 -> .04; max 1
-    assert ppo.value_loss(new_v, old_v, ret, 0.2).item() == pytest.approx(0.5 * (1.69 + 1.0) / 2, abs=1e-6)
-    assert ppo.value_loss(new_v, old_v, ret, 0.2, clipped=False).item() == pytest.approx(0.5, abs=1e-6)
+    assert ppo.value_loss(new_v, old_v, ret, 0.2).item() == pytest.approx((1.69 + 1.0) / 2, abs=1e-6)
+    assert ppo.value_loss(new_v, old_v, ret, 0.2, clipped=False).item() == pytest.approx(1.0, abs=1e-6)
 
 
 def test_soft_advantage_is_log_pi_plus_entropy_and_centred():
