@@ -231,27 +231,31 @@ class ReplayBuffer:
 # Alg. 1 l.5-6 (selection) and l.10 (target) as functions, so that tests can check them directly
 # =============================================================================================
 
-def exploration_logits(q: torch.Tensor, hp: torch.Tensor | None, beta: float, tau: float) -> torch.Tensor:
-    """Logits of Alg. 1 l.5's exploratory draw, Q/tau + beta_t HP, in float64 (so that the audit of
-    Sec. III-D holds to 1e-6 even where Q/tau is large)."""
-    logits = q.double() / tau
-    return logits if hp is None or beta == 0.0 else logits + beta * hp.double()
+def exploration_logits(q: np.ndarray, hp: np.ndarray | None, beta: float, tau: float) -> np.ndarray:
+    """Logits of Alg. 1 l.5's exploratory draw, Q/tau + beta_t HP, as a float64 numpy array ``[B, A]``
+    (float64, so that the audit of Sec. III-D holds to 1e-6 even where Q/tau is large; numpy, because
+    on one state's handful of numbers a numpy call is several times cheaper than a torch op)."""
+    logits = np.asarray(q, dtype=np.float64)
+    if tau != 1.0:
+        logits = logits / tau
+    return logits if hp is None or beta == 0.0 else logits + beta * np.asarray(hp, dtype=np.float64)
 
 
-def select_actions(q: torch.Tensor, hp: torch.Tensor | None, beta: float, eps: float, tau: float,
+def select_actions(q: np.ndarray, hp: np.ndarray | None, beta: float, eps: float, tau: float,
                    rng: np.random.Generator) -> np.ndarray:
-    """Alg. 1 l.5-6 for a batch of states: with prob. eps a ~ softmax(Q/tau + beta HP), else
-    argmax(Q + beta HP).  Two uniforms per state are drawn every call, whatever the branch, so the
-    random stream does not depend on Q or on HP."""
-    explore = rng.random(q.shape[0]) < eps
-    u = rng.random(q.shape[0])
+    """Alg. 1 l.5-6 for a batch of states (``q``, ``hp``: ``[B, A]`` arrays on the CPU): with prob. eps
+    a ~ softmax(Q/tau + beta HP), else argmax(Q + beta HP).  Two uniforms per state are drawn every
+    call, whatever the branch, so the random stream does not depend on Q or on HP."""
+    explore = rng.random(len(q)) < eps
+    u = rng.random(len(q))
     # l.6: argmax_a [Q(s,a) + beta HP(s,a)]
-    actions = exploration_logits(q, hp, beta, 1.0).argmax(dim=-1).cpu().numpy()
+    actions = exploration_logits(q, hp, beta, 1.0).argmax(axis=1)
     if explore.any():
         # l.5: inverse-CDF draw from softmax(Q/tau + beta HP), vectorised over states (skipped when
         # no state explores: late in training, with epsilon at 0.05, that is most steps)
-        probs = torch.softmax(exploration_logits(q, hp, beta, tau), dim=-1).cpu().numpy()
-        sampled = np.minimum((np.cumsum(probs, axis=1) < u[:, None]).sum(axis=1), q.shape[1] - 1)
+        z = exploration_logits(q, hp, beta, tau)
+        cdf = np.add.accumulate(np.exp(z - np.maximum.reduce(z, axis=1, keepdims=True)), axis=1)   # unnormalised
+        sampled = np.minimum(np.add.reduce(cdf < u[:, None] * cdf[:, -1:], axis=1), z.shape[1] - 1)
         actions = np.where(explore, sampled, actions)
     return actions
 
@@ -339,7 +343,7 @@ def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
     use_hp = args.beta0 > 0
     hook = None
     if use_hp:
-        hook = PriorHook(args, envs.single_observation_space, envs.single_action_space, str(device))
+        hook = PriorHook(args, envs.single_observation_space, envs.single_action_space)   # HP on the CPU, beside Q's numpy copy
     rb = ReplayBuffer(args.buffer_size, N, envs.single_observation_space,
                       extras=("reward", "phi_s", "phi_next", "violation") if use_hp else ())
 
@@ -439,17 +443,17 @@ def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
             eps = epsilon_schedule(global_step, args.start_e, args.end_e, args.epsilon_steps)
             tau = tau_schedule(global_step, args.total_steps, args.tau_start, args.tau_end)
             with torch.no_grad():
-                q = q_net(to_t(obs))                             # Q_theta(s, .)  [N, A]
-                hp = h_hat = None
-                if use_hp:
-                    # HP(s, .) from the sub-scores of Sec. III-A; danda's A_hat = Q - mean_a Q
-                    adv = (q - q.mean(dim=1, keepdim=True)).cpu().numpy()
-                    hp, h_hat = hook.scores(obs, adv, info, phi_s)
-                # Alg. 1 l.5-6: heuristic-biased selection (exploratory Boltzmann branch / greedy branch)
-                actions = select_actions(q, hp, beta_t, eps, tau, rng)
+                q = q_net(to_t(obs)).cpu().numpy()               # Q_theta(s, .)  [N, A]
+            hp = h_hat = None
+            if use_hp:
+                # HP(s, .) from the sub-scores of Sec. III-A; danda's A_hat = Q - mean_a Q
+                hp, h_hat = hook.scores(obs, q - np.add.reduce(q, axis=1, keepdims=True) / n_act, info, phi_s,
+                                        numpy=True)
+            # Alg. 1 l.5-6: heuristic-biased selection (exploratory Boltzmann branch / greedy branch)
+            actions = select_actions(q, hp, beta_t, eps, tau, rng)
             if audit.decision_due(global_step):                  # not in Alg. 1: audit, pi = softmax(Q/tau)
                 audit.decision(global_step, int(hook.memory.codes(obs[:1])[0]), int(actions[0]),
-                               exploration_logits(q, None, 0.0, tau)[0], h_hat[0].double(), beta_t)
+                               torch.from_numpy(exploration_logits(q, None, 0.0, tau)[0]), torch.from_numpy(h_hat[0]), beta_t)
             audit_reward = audit.reward_due(global_step)
             psi_s0 = np.array(info["psi"][0]) if audit_reward else None
 
@@ -512,10 +516,10 @@ def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
                 next_log += args.log_every
                 kl = audit_err = 0.0
                 if use_hp and beta_t > 0:
-                    base = exploration_logits(q, None, 0.0, tau)       # pi = softmax(Q/tau)
-                    biased = exploration_logits(q, hp, beta_t, tau)      # pi' = softmax(Q/tau + beta HP), as sampled
+                    base = torch.from_numpy(exploration_logits(q, None, 0.0, tau))      # pi = softmax(Q/tau)
+                    biased = torch.from_numpy(exploration_logits(q, hp, beta_t, tau))   # pi' as sampled
                     kl = float(kl_biased_vs_base(base, biased))
-                    dec = hook.prior.decompose(base, h_hat.double(), beta_t)
+                    dec = hook.prior.decompose(base, torch.from_numpy(h_hat), beta_t)
                     log_odds = torch.log_softmax(biased, -1) - torch.log_softmax(base, -1)
                     audit_err = float((dec.contrib.sum(-1) - dec.log_z[:, None] - log_odds).abs().max())
                 run.log(global_step, td_loss=loss_v, q_mean=q_mean, epsilon=eps, tau=tau, beta=beta_t,

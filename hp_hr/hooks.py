@@ -58,9 +58,11 @@ class PriorHook:
 
     def scores(self, obs: np.ndarray, advantage: np.ndarray, info: dict | None = None,
                phi_s: np.ndarray | None = None, candidates: np.ndarray | None = None,
-               update: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-        """(HP ``[B, A]``, h_hat ``[B, A, 4]``) as float32 tensors on the learner's device."""
-        return self.prior(self.raw(obs, advantage, info, phi_s, candidates), update=update, device=self.device)
+               update: bool = True, numpy: bool = False):
+        """(HP ``[B, A]``, h_hat ``[B, A, 4]``) as float32 tensors on the learner's device, or with
+        ``numpy`` as float64 arrays."""
+        return self.prior(self.raw(obs, advantage, info, phi_s, candidates), update=update, device=self.device,
+                          numpy=numpy)
 
     def observe(self, obs: np.ndarray, actions: np.ndarray, delta: np.ndarray, reward: np.ndarray,
                 phi_s: np.ndarray, phi_next: np.ndarray, violation: np.ndarray,

@@ -70,7 +70,7 @@ class RunningNorm:
         n = x.shape[0]
         if n == 0:
             return
-        b_mean = x.sum(axis=0) / n
+        b_mean = np.add.reduce(x, axis=0) / n           # the ufunc itself: ndarray.sum adds a Python layer
         dev = x - b_mean
         b_m2 = np.einsum("ij,ij->j", dev, dev)          # n * the batch variance
         tot = self.count + n
@@ -129,7 +129,8 @@ class HeuristicPrior:
         if update:
             self.norm.update(x)
         h_hat = (x - self.norm.mean) / self.norm.std
-        return np.clip(h_hat, -self.clip, self.clip, out=h_hat)
+        np.maximum(h_hat, -self.clip, out=h_hat)                # clip to [-1, 1] (two ufuncs: np.clip
+        return np.minimum(h_hat, self.clip, out=h_hat)          # goes through a slower Python wrapper)
 
     def score(self, h_hat):
         """HP(s, a) = sum_k w_k h_hat_k(s, a): ``[B, A, K] -> [B, A]`` (numpy or torch)."""
@@ -137,12 +138,15 @@ class HeuristicPrior:
             return h_hat @ self.w_t.to(h_hat.device, h_hat.dtype)
         return h_hat @ self.w
 
-    def __call__(self, raw, update: bool = True, device=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(HP [B, A], h_hat [B, A, K]) as float32 tensors from raw sub-scores (computed in float64;
-        on ``device``, by default the device of ``raw`` when it is a tensor, else the CPU)."""
+    def __call__(self, raw, update: bool = True, device=None, numpy: bool = False):
+        """(HP [B, A], h_hat [B, A, K]) from raw sub-scores, computed in float64: as float32 tensors on
+        ``device`` (by default the device of ``raw`` when it is a tensor, else the CPU), or with
+        ``numpy`` as the float64 arrays themselves (for a learner that selects actions in numpy)."""
+        h_hat = self.normalise(raw, update)
+        if numpy:
+            return self.score(h_hat), h_hat
         if device is None:
             device = raw.device if isinstance(raw, torch.Tensor) else "cpu"
-        h_hat = self.normalise(raw, update)
         hp = torch.from_numpy(self.score(h_hat).astype(np.float32)).to(device)
         return hp, torch.from_numpy(h_hat.astype(np.float32)).to(device)
 
