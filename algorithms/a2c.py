@@ -129,12 +129,12 @@ def train(args: Args, task) -> dict:
                     elif agent.discrete:
                         hp, h_hat = hook.scores(obs, soft_advantage(head).cpu().numpy(), info, phi_s)
                         biased = hook.prior.bias_logits(head, hp, beta_t)
-                        action = torch.distributions.Categorical(logits=biased).sample()
-                        kl_sum += float(kl_biased_vs_base(head, biased))
+                        action = agent.dist(biased).sample()
+                        kl_sum += kl_biased_vs_base(head, biased)    # a tensor: read out once per rollout
                         audit.decision(global_step, obs, action, head, h_hat, beta_t)      # Sec. III-D
                     elif beta_t > 0:
                         action, kl, pick, h_hat = hp_resample(dist, obs, hook, info, phi_s, beta_t, args.hp_candidates)
-                        kl_sum += float(kl)
+                        kl_sum += kl
                         audit.decision(global_step, obs, pick, None, h_hat, beta_t)
                     else:
                         action = dist.sample()
@@ -206,7 +206,7 @@ def train(args: Args, task) -> dict:
             f_ret, f_val = returns.reshape(-1), b_val.reshape(-1)
             var_ret = f_ret.var()
             window.append((pg_loss.item(), v_loss.item(), entropy.item(),
-                           float(1 - (f_ret - f_val).var() / var_ret) if var_ret > 0 else float("nan"), kl_sum / T))
+                           float(1 - (f_ret - f_val).var() / var_ret) if var_ret > 0 else float("nan"), float(kl_sum) / T))
             if len(window) * n * T >= 2048 or update == num_updates:
                 means = [float(np.nanmean(c)) if np.isfinite(c).any() else float("nan") for c in np.array(window).T]
                 run.log(global_step, **dict(zip(METRICS[:5], means)), beta=beta_t)

@@ -535,12 +535,12 @@ def train(args: Args, task) -> dict:
                     elif agent.discrete:
                         hp, h_hat = hook.scores(obs, soft_advantage(head).cpu().numpy(), info, phi_s)
                         biased = hook.prior.bias_logits(head, hp, beta_t)
-                        action = torch.distributions.Categorical(logits=biased).sample()
-                        kl_sum += float(kl_biased_vs_base(head, biased))
+                        action = agent.dist(biased).sample()
+                        kl_sum += kl_biased_vs_base(head, biased)    # a tensor: read out once per rollout
                         audit.decision(global_step, obs, action, head, h_hat, beta_t)      # Sec. III-D
                     elif beta_t > 0:
                         action, kl, pick, h_hat = hp_resample(dist, obs, hook, info, phi_s, beta_t, args.hp_candidates)
-                        kl_sum += float(kl)
+                        kl_sum += kl
                         audit.decision(global_step, obs, pick, None, h_hat, beta_t)
                     else:
                         action = dist.sample()
@@ -624,7 +624,7 @@ def train(args: Args, task) -> dict:
             var_ret = f_ret.var()
             explained = float(1 - (f_ret - f_val).var() / var_ret) if var_ret > 0 else float("nan")
             run.log(global_step, **{k: float(np.mean(v)) for k, v in stats.items()},
-                    explained_variance=explained, kl_biased_vs_base=kl_sum / T, beta=beta_t, learning_rate=lr)
+                    explained_variance=explained, kl_biased_vs_base=float(kl_sum) / T, beta=beta_t, learning_rate=lr)
             if run.should_stop:
                 break
             # not in Alg. 2: finite parameters?  checkpoint when due or on SIGTERM/SIGINT (then stop)
