@@ -339,7 +339,8 @@ def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
     target = QNetwork(envs.single_observation_space, n_act, task.network).to(device)
     target.load_state_dict(q_net.state_dict())
     optimizer = torch.optim.Adam(q_net.parameters(), lr=args.learning_rate,
-                                 betas=(args.adam_beta1, args.adam_beta2), weight_decay=args.weight_decay)
+                                 betas=(args.adam_beta1, args.adam_beta2), weight_decay=args.weight_decay,
+                                 fused=True)             # fused: the update in one kernel (the same rule)
     use_hp = args.beta0 > 0
     hook = None
     if use_hp:

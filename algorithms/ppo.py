@@ -477,7 +477,8 @@ def train(args: Args, task) -> dict:
     envs = make_vector_env(task, n, args.seed, train=True, alpha=args.alpha_v)
     obs_space, act_space = envs.single_observation_space, envs.single_action_space
     agent = ActorCritic(obs_space, act_space, task.network).to(device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+    # fused: Adam's update for all parameters in one kernel (the same rule; its step costs ~1/3 on the CPU)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)
     # the HP hook exists only when the prior is on: with beta0 = 0 nothing of it runs (DESIGN.md §1)
     hook = None
     if args.beta0 > 0:

@@ -100,7 +100,7 @@ def train(args: Args, task) -> dict:
     agent = ActorCritic(obs_space, act_space, task.network, value_heads=2).to(device)   # [V_E, V_I]
     rnd = RND(int(np.prod(obs_space.shape)), args.rnd_embed, args.obs_clip).to(device)
     params = list(agent.parameters()) + list(rnd.predictor.parameters())
-    optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=args.adam_eps)
+    optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=args.adam_eps, fused=True)
     ret_norm = RunningNorm(1)                          # running variance of the discounted intrinsic return
     int_return = np.zeros(n)                           # the per-env discounted intrinsic return so far
 

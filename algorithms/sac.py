@@ -359,8 +359,8 @@ def train(args: Args, task) -> dict:
     qf = TwinQ(obs_dim, act_dim).to(device)                         # Q1, Q2
     qf_target = TwinQ(obs_dim, act_dim).to(device)                  # Q1', Q2'
     qf_target.load_state_dict(qf.state_dict())
-    q_optim = torch.optim.Adam(qf.parameters(), lr=args.lr, foreach=True)
-    actor_optim = torch.optim.Adam(actor.parameters(), lr=args.lr, foreach=True)
+    q_optim = torch.optim.Adam(qf.parameters(), lr=args.lr, fused=True)        # fused: one kernel, same rule
+    actor_optim = torch.optim.Adam(actor.parameters(), lr=args.lr, fused=True)
     target_entropy = -float(act_dim)                                # Sec. IV-D: auto-tuned alpha
     log_alpha = torch.full((1,), math.log(args.alpha_init), device=device, requires_grad=args.autotune)
     alpha_optim = torch.optim.Adam([log_alpha], lr=args.lr, foreach=True) if args.autotune else None
