@@ -8,7 +8,9 @@
 
 Pairs: dqn/h-dqn, a2c/h-a2c, ppo/h-ppo on CartPole-v1 (no lookahead) and MiniGrid-DoorKey-5x5
 (lookahead: the task's exact model predicts every action's reward, Phi and violation), sac/h-sac on
-Pendulum-v1 (no lookahead; SAC has no discrete lookahead task).  Same seed and budget; base and
+Pendulum-v1 (no lookahead; SAC has no discrete lookahead task); then the same pairs on paper tasks
+with the paper's networks (Sec. IV-A, IV-D): dqn and ppo on Pong-RAM, a2c on Sokoban-10x10 and ppo
+on MiniGrid-DoorKey-8x8 (both with lookahead, CNN), sac on BipedalWalker-v3.  Same seed and budget; base and
 H-variant alternate A B A B; overhead = time(H) / time(base) - 1, median and range over the pairs.
 The goal (the paper's figure, Sec. IV-H): <= 5 % with lookahead, <= 3 % without.
 
@@ -45,7 +47,14 @@ CASES = {
     "ppo-CartPole": ("ppo", "CartPole-v1", 16 * 2048, 256, []),
     "ppo-DoorKey5": ("ppo", "MiniGrid-DoorKey-5x5", 4 * 2048, 256, []),
     "sac-Pendulum": ("sac", "Pendulum-v1", 7_000, 300, ["--learning-starts", "2000"]),
+    # paper tasks (Sec. IV-A) with the paper's networks: where the ~5 % of the paper was measured
+    "dqn-Pong": ("dqn", "Pong-RAM", 8_000, 200, ["--learning-starts", "2000"]),
+    "ppo-Pong": ("ppo", "Pong-RAM", 4 * 2048, 256, []),
+    "a2c-Sokoban": ("a2c", "Sokoban-10x10", 4_000, 200, []),
+    "ppo-DoorKey8": ("ppo", "MiniGrid-DoorKey-8x8", 2 * 2048, 256, []),
+    "sac-Bipedal": ("sac", "BipedalWalker-v3", 4_000, 300, ["--learning-starts", "1000"]),
 }
+SMOKE_CASES = ("dqn-CartPole", "a2c-CartPole", "ppo-CartPole", "sac-Pendulum")   # --smoke: the cheap ones
 SMOKE_EXTRA = {"dqn": ["--learning-starts", "100"], "sac": ["--learning-starts", "100"],
                "ppo": ["--num-envs", "4", "--steps-per-update", "128"]}
 
@@ -87,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         if c not in CASES:
             p.error(f"--cases: unknown case {c!r}; choose from {', '.join(CASES)}")
     if a.smoke:
-        a.pairs, names = 1, [c for c in names if "DoorKey" not in c]
+        a.pairs, names = 1, [c for c in names if c in SMOKE_CASES]
     m = print_machine("HP/HR overhead: base vs H-variant, training wall-clock (alternating A B A B)")
     print("# seconds of CPU time of the process (time.process_time, robust to other jobs); wall-clock beside it")
     print(f"{'case':<14} {'lookahead':>9} {'steps':>7} {'base s':>7} {'H s':>7} {'overhead % CPU median [range]':>30}"
@@ -99,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
             if a.smoke:
                 steps, extra = smoke_steps, SMOKE_EXTRA.get(algo, [])
             else:
-                steps = int(steps * a.scale)
+                steps = max(int(steps * a.scale), 2048 if algo == "ppo" else 1)   # PPO: at least one update
             base_t, h_t, base_w, h_w = [], [], [], []
             if not a.smoke:       # not timed: first-call set-up and lazy imports of both sides
                 for algo_name in (algo, "h-" + algo):

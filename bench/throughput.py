@@ -4,6 +4,7 @@
     python bench/throughput.py                        # the four cases below, 3 A/B pairs each
     python bench/throughput.py --pairs 5 --cases ppo-CartPole,dqn-Pong-RAM
     python bench/throughput.py --smoke                # tiny budgets: checks that the script starts
+    python bench/throughput.py --cases ppo-CartPole --profile   # and where each side spends its time
 
 Cases: PPO on CartPole-v1, DQN on CartPole-v1 and on Pong-RAM, SAC on Pendulum-v1.  Both sides get
 the *same* hyperparameters (SB3's are built from our resolved ``Args``, see ``sb3_model``), the same
@@ -298,6 +299,23 @@ CASES = {
 }
 
 
+def profile_call(label: str, fn, top: int = 15) -> str:
+    """cProfile ``fn()``; the ``top`` functions by own time, as text (where the time goes)."""
+    import cProfile
+    import pstats
+    prof = cProfile.Profile()
+    prof.enable()
+    fn()
+    prof.disable()
+    stats = pstats.Stats(prof)
+    rows = sorted(((tt, ct, nc, f"{os.path.basename(f)}:{line}({name})")
+                   for (f, line, name), (cc, nc, tt, ct, callers) in stats.stats.items()), reverse=True)
+    lines = [f"  profile of {label}: total {stats.total_tt:.2f} s (under the profiler)",
+             f"  {'own s':>7} {'cum s':>7} {'calls':>8}  function"]
+    lines += [f"  {tt:>7.2f} {ct:>7.2f} {nc:>8}  {name}" for tt, ct, nc, name in rows[:top]]
+    return "\n".join(lines)
+
+
 def task_of(env: str):
     from predicates.registry import get_task
     return get_task(env)
@@ -309,6 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pairs", type=int, default=3, help="A/B pairs per case (ours, SB3, ours, SB3, ...)")
     p.add_argument("--scale", type=float, default=1.0, help="multiply every case's budget")
     p.add_argument("--json", default="", help="also write the figures to this JSON file")
+    p.add_argument("--profile", action="store_true", help="after each case, cProfile one run of each side")
     p.add_argument("--smoke", action="store_true", help="tiny budgets, one pair: checks the script starts")
     a = p.parse_args(argv)
     names = [c for c in a.cases.split(",") if c]
@@ -348,6 +367,11 @@ def main(argv: list[str] | None = None) -> int:
             sys.stdout.flush()
             results["cases"][name] = {"steps": steps, "ours_cpu_sps": ours, "sb3_cpu_sps": sb3,
                                       "ratio_cpu": ratios, "ratio_wall": wall_ratios}
+            if a.profile:
+                _, args, task = our_run_args(case.algo, case.env, 0, steps, extra, out)
+                print(profile_call(f"ours, {name}", lambda: run_ours(case.algo, case.env, 0, steps, extra, out)))
+                print(profile_call(f"SB3, {name}", lambda: run_sb3(case.algo, args, task, 0, steps)))
+                sys.stdout.flush()
     print(f"# load average at the end {[round(x, 2) for x in os.getloadavg()]}")
     if a.json:
         with open(a.json, "w") as fh:
