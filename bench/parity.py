@@ -39,6 +39,11 @@ CASES = {
     "a2c-CartPole": ("a2c", "CartPole-v1", 50_000, []),
     "sac-Pendulum": ("sac", "Pendulum-v1", 8_000, ["--learning-starts", "1000"]),
 }
+# Diagnostics, not in the default list: name them with --cases.  dqn-CartPole-uniform makes our
+# exploratory branch (Alg. 1 l.5, softmax(Q/tau)) all but uniform with tau = 1e6, i.e. SB3's
+# epsilon branch; if it closes the gap of dqn-CartPole, the gap is that rule of the paper's.
+DIAGNOSTIC = {"dqn-CartPole-uniform": ("dqn", "CartPole-v1", 30_000, [*CASES["dqn-CartPole"][3], "--tau-start", "1e6",
+                                                                     "--tau-end", "1e6"])}
 LONG = {"ppo-LunarLander": ("ppo", "LunarLander-v2", 1_001_472, [])}   # LunarLander-v3 in gymnasium 1.x
 SMOKE = {"ppo": (256, ["--num-envs", "4", "--steps-per-update", "128"]), "dqn": (300, ["--learning-starts", "100"]), "a2c": (400, []),
          "sac": (200, ["--learning-starts", "100"])}
@@ -72,14 +77,14 @@ def our_final_return(summary: dict) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, from {', '.join([*CASES, *LONG])}")
+    p.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, from {', '.join([*CASES, *DIAGNOSTIC, *LONG])}")
     p.add_argument("--seeds", default="0,7,13", help="comma-separated seeds (the protocol's first three)")
     p.add_argument("--episodes", type=int, default=10, help="deterministic evaluation episodes per final policy")
     p.add_argument("--long", action="store_true", help="also PPO on LunarLander-v3 (about 1e6 steps: hours here)")
     p.add_argument("--json", default="", help="also write the figures to this JSON file")
     p.add_argument("--smoke", action="store_true", help="tiny budgets, one seed: checks the script starts")
     a = p.parse_args(argv)
-    table = {**CASES, **LONG}
+    table = {**CASES, **DIAGNOSTIC, **LONG}
     names = [c for c in a.cases.split(",") if c] + (list(LONG) if a.long else [])
     for c in names:
         if c not in table:
