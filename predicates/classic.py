@@ -21,7 +21,8 @@ class CartPolePredicates(PredicateSet):
 
     def psi(self, env, obs, info):
         x, theta = float(obs[0]), float(obs[2])
-        return np.clip(np.array([1.0 - abs(theta) / 0.2095, 1.0 - abs(x) / 2.4]), 0.0, 1.0)
+        # clipped with Python's min/max: np.clip on two numbers costs more than the env's own step
+        return np.array([min(1.0, max(0.0, 1.0 - abs(theta) / 0.2095)), min(1.0, max(0.0, 1.0 - abs(x) / 2.4))])
 
     def violation(self, env, obs, info, action):
         x, theta = float(obs[0]), float(obs[2])
