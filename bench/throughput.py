@@ -294,9 +294,18 @@ CASES = {
     # warm-start 5e3 (our default), so the budget is mostly updates: one per 4 steps, batch 32
     "dqn-CartPole": Case("dqn", "CartPole-v1", 25_000, smoke_steps=400, smoke_extra=["--learning-starts", "200"]),
     "dqn-Pong-RAM": Case("dqn", "Pong-RAM", 20_000, smoke_steps=300, smoke_extra=["--learning-starts", "200"]),
+    # not in the default list: epsilon fixed at 0.05 and a short warm-start, so that SB3 too runs Q at
+    # (almost) every step, as ours always does (Alg. 1 l.5's Boltzmann branch needs Q): this isolates
+    # the per-step machinery from that difference of the algorithm
+    "dqn-CartPole-eps0.05": Case("dqn", "CartPole-v1", 25_000,
+                                 extra=["--start-e", "0.05", "--end-e", "0.05", "--learning-starts", "500"],
+                                 smoke_steps=400, smoke_extra=["--learning-starts", "200"]),
     # 5e3 uniform warm-start steps, then one update per step with batch 256
     "sac-Pendulum": Case("sac", "Pendulum-v1", 9_000, smoke_steps=300, smoke_extra=["--learning-starts", "150"]),
 }
+
+
+DEFAULT_CASES = ("ppo-CartPole", "dqn-CartPole", "dqn-Pong-RAM", "sac-Pendulum")
 
 
 def profile_call(label: str, fn, top: int = 15) -> str:
@@ -323,7 +332,7 @@ def task_of(env: str):
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, from {', '.join(CASES)}")
+    p.add_argument("--cases", default=",".join(DEFAULT_CASES), help=f"comma-separated, from {', '.join(CASES)}")
     p.add_argument("--pairs", type=int, default=3, help="A/B pairs per case (ours, SB3, ours, SB3, ...)")
     p.add_argument("--scale", type=float, default=1.0, help="multiply every case's budget")
     p.add_argument("--json", default="", help="also write the figures to this JSON file")
