@@ -92,8 +92,8 @@ class RunningNorm:
         return {"mean": self.mean.tolist(), "var": self.var.tolist(), "count": self.count}
 
     def load_state_dict(self, d: dict) -> None:
-        self.mean = np.asarray(d["mean"], dtype=np.float64)
-        self.var = np.asarray(d["var"], dtype=np.float64)
+        self.mean = np.array(d["mean"], dtype=np.float64)      # copies: update() works in place
+        self.var = np.array(d["var"], dtype=np.float64)
         self.count = float(d["count"])
         self._std = np.sqrt(self.var + self.eps)
 
