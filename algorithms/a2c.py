@@ -76,7 +76,7 @@ def train(args: Args, task) -> dict:
     obs_space, act_space = envs.single_observation_space, envs.single_action_space
     agent = ActorCritic(obs_space, act_space, task.network).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, fused=True)   # fused: one kernel, same rule
-    # the HP hook exists only when the prior is on: with beta0 = 0 nothing of it runs (DESIGN.md §1)
+    # the HP hook exists only when the prior is on: with beta0 = 0 nothing of it runs (docs/design.md §1)
     hook = None
     if args.beta0 > 0:
         from hp_hr.hooks import PriorHook

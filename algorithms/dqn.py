@@ -28,13 +28,13 @@ numbers and writes the same evals.csv as ``dqn`` (tests/test_dqn.py).
 Readings of the places where Alg. 1 is loose (README, "Deviations and readings"):
 
 * ``done`` in l.9/l.10 is gymnasium's ``terminated``; at a time limit (``truncated``) the target
-  bootstraps from the *real* final observation (DESIGN.md §2).
+  bootstraps from the *real* final observation (docs/design.md §2).
 * l.11: Huber loss (smooth L1, delta 1) and gradient-norm clip 10 (Sec. IV-D), Adam with L2 weight
   decay 1e-5 (torch's coupled ``weight_decay``).
 * Not in Alg. 1: warm-start (no update before 5e3 steps), one update every 4 agent steps (the paper
   gives no train frequency; 4 is Mnih et al. 2015's value), the target copy every 10,000 agent steps,
   evaluation (greedy Q, no prior, native reward, on its own seeded envs).
-* HP's inputs (DESIGN.md §3): danda's advantage is A_hat(s,a) = Q(s,a) - mean_a' Q(s,a') (the
+* HP's inputs (docs/design.md §3): danda's advantage is A_hat(s,a) = Q(s,a) - mean_a' Q(s,a') (the
   dueling-style centring: a per-state constant moves neither the softmax nor the argmax, and the
   mean keeps A_hat centred where the z-score's clip works best); sama, dana and bheda's count read
   the hashed memory, which each TD update feeds with the TD errors of its replay batch

@@ -29,7 +29,7 @@ the mean KL(pi' || pi_theta) of each rollout is logged (``kl_biased_vs_base``) a
 beta_t -> 0 (Lemma 2's annealing).
 
 Continuous actions: a diagonal Gaussian with a state-independent log-std.  There HP uses K
-candidates and resampling (DESIGN.md §3, as SAC): draw K actions from pi_theta, pick one with
+candidates and resampling (docs/design.md §3, as SAC): draw K actions from pi_theta, pick one with
 probabilities softmax(beta_t HP(s, a_k)).  The logged KL is then that of the resampling choice
 against a uniform pick, sum_k q_k log(K q_k), an estimate of KL(pi' || pi_theta).
 
@@ -251,7 +251,7 @@ def greedy_policy(agent: ActorCritic, action_space: spaces.Space, device):
 
 
 def hp_resample(dist, obs_np, hook, info, phi_s, beta_t: float, k: int):
-    """Continuous HP (DESIGN.md §3): K candidates from pi_theta, one picked ∝ exp(beta_t HP).
+    """Continuous HP (docs/design.md §3): K candidates from pi_theta, one picked ∝ exp(beta_t HP).
 
     Returns (actions ``[B, D]``, the resampling KL estimate sum_k q_k log(K q_k) averaged, and for
     the audit the picked index ``[B]`` and h_hat ``[B, K, 4]``).
@@ -479,7 +479,7 @@ def train(args: Args, task) -> dict:
     agent = ActorCritic(obs_space, act_space, task.network).to(device)
     # fused: Adam's update for all parameters in one kernel (the same rule; its step costs ~1/3 on the CPU)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)
-    # the HP hook exists only when the prior is on: with beta0 = 0 nothing of it runs (DESIGN.md §1)
+    # the HP hook exists only when the prior is on: with beta0 = 0 nothing of it runs (docs/design.md §1)
     hook = None
     if args.beta0 > 0:
         from hp_hr.hooks import PriorHook

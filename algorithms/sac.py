@@ -2,7 +2,7 @@
 
 The paper gives no separate pseudocode for SAC: Sec. IV-C (the note after Alg. 2) says the hooks
 carry over "analogously" -- bias action sampling by exp(beta_t * HP) and compute the targets on the
-shaped reward r' -- and Sec. IV-D gives the hyperparameters.  DESIGN.md §3 fixes how a prior over a
+shaped reward r' -- and Sec. IV-D gives the hyperparameters.  docs/design.md §3 fixes how a prior over a
 *continuous* action is sampled: sampling-importance-resampling (SIR) over K candidates.  This file
 follows the pseudocode below; each numbered line is marked in the code ("# l.7: ...").
 
@@ -23,7 +23,7 @@ follows the pseudocode below; each numbered line is marked in the code ("# l.7: 
     13      actor:       minimise alpha * log pi_theta(a~|s) - min_i Q_i(s, a~),  a~ ~ pi_theta(.|s)
     14      temperature: minimise -log(alpha) * (log pi_theta(a~|s) + target_entropy)
     15      Q_i' <- tau * Q_i + (1 - tau) * Q_i'
-    16      (H-SAC) feed the hashed memory with the batch's TD errors (DESIGN.md §3, source 2)
+    16      (H-SAC) feed the hashed memory with the batch's TD errors (docs/design.md §3, source 2)
 
 As in Alg. 2, HP changes only which action is executed: losses and targets (l.10-14) are SAC's own.
 SIR draws exactly from pi' ∝ pi_theta * exp(beta_t * HP) only as K -> infinity; with K candidates
@@ -97,7 +97,7 @@ class Args(CommonArgs):
     updates_per_step: int = arg(1, "gradient updates per vector-env step")
     autotune: bool = arg(True, "tune the temperature alpha towards entropy -action_dim (Sec. IV-D)")
     alpha_init: float = arg(1.0, "initial temperature alpha (the fixed value with --no-autotune)")
-    num_candidates: int = arg(16, "H-SAC: K candidate actions per state for the SIR draw from pi' (DESIGN.md §3)")
+    num_candidates: int = arg(16, "H-SAC: K candidate actions per state for the SIR draw from pi' (docs/design.md §3)")
     num_envs: int = arg(1, "parallel training envs (one vector env)")
     log_every: int = arg(1_000, "write the losses to train.csv every N agent steps")
 
@@ -565,7 +565,7 @@ def train(args: Args, task) -> dict:
                     with torch.no_grad():
                         torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
 
-                    # l.16 (H-SAC): the batch's TD errors feed the hashed memory (DESIGN.md §3, source 2);
+                    # l.16 (H-SAC): the batch's TD errors feed the hashed memory (docs/design.md §3, source 2);
                     # bheda's next-state spread is the twin target critics' variance (Q1' - Q2')^2 / 4
                     if hook is not None:
                         delta = (0.5 * (q1 + q2) - y).detach().cpu().numpy()

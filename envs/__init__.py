@@ -1,4 +1,4 @@
-"""Environments written for this project and registered with gymnasium (DESIGN.md §1).
+"""Environments written for this project and registered with gymnasium (docs/design.md §1).
 
 Importing ``envs`` registers:
 

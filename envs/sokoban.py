@@ -12,7 +12,7 @@ that Sokoban RL work has settled on (gym-sokoban, Boxoban):
   pushes when a box is in the way.)
 * **Reward.** -0.1 per step, +1 for a box pushed onto a goal, -1 for a box pushed off one, +10
   and termination when every box is on a goal.  The step limit is a ``TimeLimit``, so running out
-  of time is signalled as *truncation* (DESIGN.md §2).
+  of time is signalled as *truncation* (docs/design.md §2).
 * **Observation.** The board state, one channel per tile type (wall, goal, box, player), HWC uint8
   with values {0, 255}, every cell drawn as a ``cell_px`` x ``cell_px`` block.  ``cell_px`` is the
   smallest integer that makes the image at least 36 pixels wide, the least the paper's CNN
@@ -29,7 +29,7 @@ that Sokoban RL work has settled on (gym-sokoban, Boxoban):
   ``reset(options={"level_id": i})`` plays level i; ``reset(options={"board": rows})`` a
   hand-made board in the usual text notation (``parse_board``; used by the tests).
 * **Model.** ``simulate(action)`` returns the exact successor, reward and termination without
-  touching the env: it is the cheap exact model the HP lookahead uses (DESIGN.md §3).
+  touching the env: it is the cheap exact model the HP lookahead uses (docs/design.md §3).
 """
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ def arg(default, help: str, **kw):
     return field(default=default, metadata={"help": help, **kw})
 
 
-# The HP/HR strength each algorithm name implies (DESIGN.md §1): H-variants switch both hooks on,
+# The HP/HR strength each algorithm name implies (docs/design.md §1): H-variants switch both hooks on,
 # PBRS-PPO only the shaping, base algorithms and RND-PPO neither.
 HOOK_DEFAULTS = {
     "dqn": (0.0, 0.0), "h-dqn": (0.6, 0.5),

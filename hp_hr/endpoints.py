@@ -6,7 +6,7 @@
     final score    per seed: the mean of the last five evaluations.
     stability      per method and task: std / |mean| over seeds of the final score.
 
-The threshold rule (DESIGN.md §5):
+The threshold rule (docs/design.md §5):
 
     curve      = the baseline's seed-mean evaluation curve (seeds put on one step grid)
     ma         = its trailing moving average, window k = ceil(10% of the evaluations)
@@ -178,7 +178,7 @@ class Threshold:
 
 def threshold_from_curve(curve: np.ndarray, fraction: float = THRESHOLD_FRACTION,
                          plateau_fraction: float = PLATEAU_FRACTION) -> Threshold:
-    """The threshold rule of DESIGN.md §5 applied to a seed-mean curve."""
+    """The threshold rule of docs/design.md §5 applied to a seed-mean curve."""
     curve = np.asarray(curve, dtype=np.float64)
     k = max(1, math.ceil(plateau_fraction * len(curve)))
     plateau = float(np.mean(moving_average(curve, k)[-k:]))

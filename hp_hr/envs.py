@@ -1,4 +1,4 @@
-"""Vector envs with same-step autoreset, so no final observation is ever lost (DESIGN.md §2).
+"""Vector envs with same-step autoreset, so no final observation is ever lost (docs/design.md §2).
 
 With ``AutoresetMode.SAME_STEP`` an env whose episode ended returns the *next* episode's first
 observation at once, and puts the real final observation in ``info["final_obs"]``.  Learners that

@@ -132,7 +132,7 @@ def _dedupe(jobs: Iterable[Job]) -> list[Job]:
 
 
 def _registry():
-    """The task registry lives with the predicates (DESIGN.md §1); imported only when a protocol or
+    """The task registry lives with the predicates (docs/design.md §1); imported only when a protocol or
     an availability check needs it, so that hp_hr itself depends on nothing of the project."""
     from predicates import registry
     return registry

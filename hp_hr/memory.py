@@ -1,4 +1,4 @@
-"""The experience-statistics memory behind the sub-scores (DESIGN.md §3, source 2).
+"""The experience-statistics memory behind the sub-scores (docs/design.md §3, source 2).
 
 The sub-scores of Sec. III-A need, for every *candidate* action, quantities about an outcome that
 has not happened yet: the variance of the TD error, the near-term progress, the visit count, the

@@ -10,9 +10,9 @@ Three pieces live here:
   inside the env (so it also runs inside vector-env workers) and reports them through ``info``:
   ``info["psi"]`` (J values), ``info["phi"]``, ``info["violation"]`` and, where the task has a cheap
   exact model, the per-action lookahead ``info["la_reward"]``, ``info["la_phi"]``,
-  ``info["la_violation"]`` (DESIGN.md §3, source 1).
+  ``info["la_violation"]`` (docs/design.md §3, source 1).
 * ``shaped_reward`` / ``next_potential`` / ``phi_increments`` -- the shaping term of Sec. III-B with the
-  episodic reading of DESIGN.md §2: a *terminated* episode's absorbing state has Phi = 0, a
+  episodic reading of docs/design.md §2: a *terminated* episode's absorbing state has Phi = 0, a
   *truncated* one keeps the potential of its real final observation.
 """
 from __future__ import annotations
@@ -81,7 +81,7 @@ class PredicateSet:
 
 
 class NoPredicates(PredicateSet):
-    """Any task without predicates: Phi = 0, no safety predicates (DESIGN.md §4)."""
+    """Any task without predicates: Phi = 0, no safety predicates (docs/design.md §4)."""
 
 
 class PredicateWrapper(gym.Wrapper):
@@ -135,7 +135,7 @@ class PredicateWrapper(gym.Wrapper):
 
 
 # --------------------------------------------------------------------------------------------
-# Shaping (Sec. III-B) with the episodic reading of DESIGN.md §2
+# Shaping (Sec. III-B) with the episodic reading of docs/design.md §2
 # --------------------------------------------------------------------------------------------
 
 def final_info_field(info: dict, key: str, done: np.ndarray, default: float = 0.0) -> np.ndarray:

@@ -1,5 +1,5 @@
 """Run folders, evaluation, early stopping and the progress bar: what every algorithm shares and what
-is not learning logic (DESIGN.md §1).  The folder layout is a contract the analysis relies on:
+is not learning logic (docs/design.md §1).  The folder layout is a contract the analysis relies on:
 
     <out>/<task>/<algo>[+<tag>]/seed<k>/
         config.json    every argument, package versions, git commit, machine

@@ -1,4 +1,4 @@
-"""Schedules (paper Sec. III-C "Schedules", Sec. IV-D, DESIGN.md §3).
+"""Schedules (paper Sec. III-C "Schedules", Sec. IV-D, docs/design.md §3).
 
 All take the current step ``t`` and the run's budget ``total`` (agent steps) and are pure functions.
 """

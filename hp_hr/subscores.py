@@ -1,4 +1,4 @@
-"""The four raw sub-scores of Sec. III-A, built from what a learner already has (DESIGN.md §3 table).
+"""The four raw sub-scores of Sec. III-A, built from what a learner already has (docs/design.md §3 table).
 
     sama  (risk moderation)       -Var[delta(s,a)] - eta * violation(s,a)
     dana  (near-term progress)     r_hat(s,a) + max(Phi(s') - Phi(s), 0)

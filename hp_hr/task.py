@@ -1,4 +1,4 @@
-"""What an algorithm knows about its task: an env factory plus the task's metadata (DESIGN.md §1).
+"""What an algorithm knows about its task: an env factory plus the task's metadata (docs/design.md §1).
 
 The registry that fills these in for the paper's ten tasks lives with the predicates
 (``predicates/registry.py``); algorithms receive a ``Task`` and never look a task up by name.

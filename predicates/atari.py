@@ -2,7 +2,7 @@
 
 Observation: the console's 128 RAM bytes (uint8), the "RAM" setting of Sec. V-A, with the ALE v5
 defaults written out: frame-skip 4 and sticky actions with p = 0.25.  Training clips the native
-reward to [-1, 1] (Sec. V-A "Reward normalization"; DESIGN.md §2 shapes the *clipped* reward);
+reward to [-1, 1] (Sec. V-A "Reward normalization"; docs/design.md §2 shapes the *clipped* reward);
 evaluation envs are built without the clip.
 
 Budgets (Sec. IV-E / V-C): 10 M emulator frames = 2.5 M agent steps at frame-skip 4; evaluation

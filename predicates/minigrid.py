@@ -22,7 +22,7 @@ Safety predicate.  DoorKey has no lava and no irreversible failure.  The one cle
 *dropping the key while the door is still locked* (it undoes the key subgoal); that is the safety
 predicate.  It is a soft one: the agent can pick the key up again.
 
-Lookahead (DESIGN.md §3): exact, from the grid state, without copying the env: for each of the
+Lookahead (docs/design.md §3): exact, from the grid state, without copying the env: for each of the
 7 actions we work out the forward cell's effect (move, goal reward 1 - 0.9 * (t + 1) / T_max,
 pick-up, drop, door toggle) by the rules of ``MiniGridEnv.step``.
 """

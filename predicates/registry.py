@@ -2,7 +2,7 @@
 
 Each task family's module (``predicates/atari.py``, ``sokoban.py``, ``minigrid.py``, ``procgen.py``,
 ``box2d.py``, ``classic.py``) defines a module-level list ``TASKS``; this module collects them.
-Any other gymnasium id is accepted too: it runs with Phi = 0 and no safety predicates (DESIGN.md §4).
+Any other gymnasium id is accepted too: it runs with Phi = 0 and no safety predicates (docs/design.md §4).
 """
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ on goals, a corner-trap detector and Manhattan progress; here they are:
 
 Safety predicate: the last move pushed a box into a dead corner off a goal (irreversible).
 
-Lookahead (DESIGN.md §3, source 1): for each of the 5 actions the env's exact model
+Lookahead (docs/design.md §3, source 1): for each of the 5 actions the env's exact model
 (``SokobanEnv.simulate``) gives the next reward, the psi of the successor and whether the move
 traps a box -- five calls of a pure function of a few cells, no env copy.
 """

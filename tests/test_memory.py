@@ -1,4 +1,4 @@
-"""The hashed experience memory of DESIGN.md §3 and the sub-score builder."""
+"""The hashed experience memory of docs/design.md §3 and the sub-score builder."""
 import numpy as np
 
 from hp_hr.memory import HashedMemory

@@ -71,7 +71,7 @@ def test_lemma1_episodic_mdps_with_zero_terminal_potential(seed):
 
 def test_invariance_breaks_without_zero_terminal_potential():
     """Two terminal states with different potentials: if the terminal potential is not zeroed, the
-    shaped problem prefers the worse exit -- so the zeroing of DESIGN.md §2 is necessary."""
+    shaped problem prefers the worse exit -- so the zeroing of docs/design.md §2 is necessary."""
     S, A, gamma, lam = 3, 2, 0.99, 1.0
     P = np.zeros((S, A, S))
     P[0, 0, 1] = 1.0            # a0 -> T1 with reward 0.5
