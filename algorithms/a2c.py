@@ -51,6 +51,7 @@ class Args(CommonArgs):
     vf_coef: float = arg(0.5, "value-loss coefficient")
     max_grad_norm: float = arg(0.5, "global gradient-norm clip")
     hp_candidates: int = arg(16, "continuous actions only: K candidates for the HP resampling")
+    danda: str = arg("td", "danda's A_hat: 'td' (the memory's mean TD error of (s, a)) or 'soft' (log pi + H(pi))")
 
 
 METRICS = ("policy_loss", "value_loss", "entropy", "explained_variance", "kl_biased_vs_base", "beta")
@@ -64,13 +65,16 @@ def validate(args: Args, task) -> None:
                          f" {args.num_envs} x {args.num_steps} steps; raise it")
     if task.action == "continuous" and args.beta0 > 0 and args.hp_candidates < 2:
         raise UsageError(f"--hp-candidates: the HP resampling needs K >= 2 candidates, got {args.hp_candidates}")
+    if args.danda not in ("td", "soft"):
+        raise UsageError(f"--danda: expected 'td' or 'soft', got {args.danda!r}")
 
 
 def train(args: Args, task) -> dict:
     seed_everything(args.seed)
     device = torch.device(args.device)
     n, T = args.num_envs, args.num_steps
-    num_updates = args.total_steps // (n * T)        # the budget is used in whole rollouts
+    num_updates = args.total_steps // (n * T)        # the budget is used in whole rollouts ...
+    budget = num_updates * n * T                     # ... so beta_t reaches 0 at the last update's last step
 
     envs = make_vector_env(task, n, args.seed, train=True, alpha=args.alpha_v)
     obs_space, act_space = envs.single_observation_space, envs.single_action_space
@@ -106,7 +110,7 @@ def train(args: Args, task) -> dict:
         else:
             obs, info = envs.reset(seed=args.seed)
             phi_s = vector_phi(info, n)               # Phi of the current observations
-            run.maybe_evaluate(0, policy, beta_schedule(args.beta0, 0, args.total_steps, args.beta_anneal))
+            run.maybe_evaluate(0, policy, beta_schedule(args.beta0, 0, budget, args.beta_anneal))
             first, window = 1, []                     # window: metrics of the updates since the last log row
         psi_s = info.get("psi")                       # the predicates of the current observations (audit)
 
@@ -118,7 +122,7 @@ def train(args: Args, task) -> dict:
             # ---- Alg. 2 l.3: collect a T-step rollout ---------------------------------------
             for t in range(T):
                 global_step += n
-                beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)
+                beta_t = beta_schedule(args.beta0, global_step, budget, args.beta_anneal)
                 obs_t = obs_tensor(obs, device)
                 with torch.no_grad():
                     head, value = agent(obs_t)
@@ -127,13 +131,16 @@ def train(args: Args, task) -> dict:
                     if hook is None:
                         action = dist.sample()
                     elif agent.discrete:
-                        hp, h_hat = hook.scores(obs, soft_advantage(head).cpu().numpy(), info, phi_s)
+                        # danda's A_hat: the memory's E[delta | s, a] (None), or pi's own soft advantage
+                        adv = soft_advantage(head).cpu().numpy() if args.danda == "soft" else None
+                        hp, h_hat = hook.scores(obs, adv, info, phi_s)
                         biased = hook.prior.bias_logits(head, hp, beta_t)
                         action = agent.dist(biased).sample()
                         kl_sum += kl_biased_vs_base(head, biased)    # a tensor: read out once per rollout
                         audit.decision(global_step, obs, action, head, h_hat, beta_t)      # Sec. III-D
                     elif beta_t > 0:
-                        action, kl, pick, h_hat = hp_resample(dist, obs, hook, info, phi_s, beta_t, args.hp_candidates)
+                        action, kl, pick, h_hat = hp_resample(dist, obs, hook, info, phi_s, beta_t, args.hp_candidates,
+                                                              args.danda)
                         kl_sum += kl
                         audit.decision(global_step, obs, pick, None, h_hat, beta_t)
                     else:

@@ -242,10 +242,11 @@ def exploration_logits(q: np.ndarray, hp: np.ndarray | None, beta: float, tau: f
 
 
 def select_actions(q: np.ndarray, hp: np.ndarray | None, beta: float, eps: float, tau: float,
-                   rng: np.random.Generator) -> np.ndarray:
+                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Alg. 1 l.5-6 for a batch of states (``q``, ``hp``: ``[B, A]`` arrays on the CPU): with prob. eps
-    a ~ softmax(Q/tau + beta HP), else argmax(Q + beta HP).  Two uniforms per state are drawn every
-    call, whatever the branch, so the random stream does not depend on Q or on HP."""
+    a ~ softmax(Q/tau + beta HP), else argmax(Q + beta HP).  Returns (actions ``[B]``, explored ``[B]``:
+    True where l.5's draw chose).  Two uniforms per state are drawn every call, whatever the branch,
+    so the random stream does not depend on Q or on HP."""
     explore = rng.random(len(q)) < eps
     u = rng.random(len(q))
     # l.6: argmax_a [Q(s,a) + beta HP(s,a)]
@@ -257,7 +258,7 @@ def select_actions(q: np.ndarray, hp: np.ndarray | None, beta: float, eps: float
         cdf = np.add.accumulate(np.exp(z - np.maximum.reduce(z, axis=1, keepdims=True)), axis=1)   # unnormalised
         sampled = np.minimum(np.add.reduce(cdf < u[:, None] * cdf[:, -1:], axis=1), z.shape[1] - 1)
         actions = np.where(explore, sampled, actions)
-    return actions
+    return actions, explore
 
 
 def td_target(rewards: torch.Tensor, terminated: torch.Tensor, next_q: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -423,11 +424,11 @@ def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
     try:
         # Alg. 1 l.2/l.4: episodes run inside the vector env; the loop counts agent steps
         while global_step < args.total_steps and not run.should_stop:
-            beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)
             # ---- not in Alg. 1: evaluation, then the checkpoint (so every log row up to this step precedes it)
             if run.eval_due(global_step):
                 check_parameters(q_net, global_step, "Q-network parameter")
-            run.maybe_evaluate(global_step, greedy_policy, beta_t)
+            run.maybe_evaluate(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps,
+                                                                         args.beta_anneal))
             if stop.requested or (args.checkpoint_every and global_step >= next_ckpt):
                 check_parameters(q_net, global_step, "Q-network parameter")
                 if args.checkpoint_every:
@@ -441,6 +442,8 @@ def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
                     print(f"run.py: {signal.Signals(stop.signum).name} at step {global_step}: {saved} "
                           f"({run.dir})", file=sys.stderr)
                     raise SystemExit(128 + stop.signum)
+            # beta_t of the decision that takes the run to agent step global_step + N (0 at the budget's end)
+            beta_t = beta_schedule(args.beta0, global_step + N, args.total_steps, args.beta_anneal)
             eps = epsilon_schedule(global_step, args.start_e, args.end_e, args.epsilon_steps)
             tau = tau_schedule(global_step, args.total_steps, args.tau_start, args.tau_end)
             with torch.no_grad():
@@ -451,10 +454,14 @@ def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
                 hp, h_hat = hook.scores(obs, q - np.add.reduce(q, axis=1, keepdims=True) / n_act, info, phi_s,
                                         numpy=True)
             # Alg. 1 l.5-6: heuristic-biased selection (exploratory Boltzmann branch / greedy branch)
-            actions = select_actions(q, hp, beta_t, eps, tau, rng)
-            if audit.decision_due(global_step):                  # not in Alg. 1: audit, pi = softmax(Q/tau)
-                audit.decision(global_step, int(hook.memory.codes(obs[:1])[0]), int(actions[0]),
-                               torch.from_numpy(exploration_logits(q, None, 0.0, tau)[0]), torch.from_numpy(h_hat[0]), beta_t)
+            actions, explored = select_actions(q, hp, beta_t, eps, tau, rng)
+            if audit.decision_due(global_step):                  # not in Alg. 1: audit the branch that chose
+                state_id = int(hook.memory.codes(obs[:1])[0])
+                if explored[0]:                                  # l.5: pi = softmax(Q/tau) against pi'
+                    audit.decision(global_step, state_id, int(actions[0]), torch.from_numpy(
+                        exploration_logits(q, None, 0.0, tau)[0]), torch.from_numpy(h_hat[0]), beta_t, branch="explore")
+                else:                                            # l.6: the margin over the runner-up
+                    audit.greedy_decision(global_step, state_id, int(actions[0]), q[0], h_hat[0], beta_t)
             audit_reward = audit.reward_due(global_step)
             psi_s0 = np.array(info["psi"][0]) if audit_reward else None
 

@@ -87,6 +87,7 @@ class Args(CommonArgs):
     vf_coef: float = arg(0.5, "value-loss coefficient")
     max_grad_norm: float = arg(0.5, "global gradient-norm clip")
     hp_candidates: int = arg(16, "continuous actions only: K candidates for the HP resampling")
+    danda: str = arg("td", "danda's A_hat: 'td' (the memory's mean TD error of (s, a)) or 'soft' (log pi + H(pi))")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -223,6 +224,8 @@ def validate(args: Args, task) -> None:
         raise UsageError("--minibatch-size/--update-epochs: must be >= 1")
     if task.action == "continuous" and args.beta0 > 0 and args.hp_candidates < 2:
         raise UsageError(f"--hp-candidates: the HP resampling needs K >= 2 candidates, got {args.hp_candidates}")
+    if args.danda not in ("td", "soft"):
+        raise UsageError(f"--danda: expected 'td' or 'soft', got {args.danda!r}")
 
 
 def obs_tensor(obs: np.ndarray, device) -> torch.Tensor:
@@ -250,15 +253,20 @@ def greedy_policy(agent: ActorCritic, action_space: spaces.Space, device):
     return act
 
 
-def hp_resample(dist, obs_np, hook, info, phi_s, beta_t: float, k: int):
+def hp_resample(dist, obs_np, hook, info, phi_s, beta_t: float, k: int, danda: str = "td"):
     """Continuous HP (docs/design.md §3): K candidates from pi_theta, one picked ∝ exp(beta_t HP).
+
+    danda's A_hat per candidate: the memory's mean TD error at the binned (s, a_k) (``danda='td'``), or
+    the candidate's log-density plus the entropy (``'soft'``).
 
     Returns (actions ``[B, D]``, the resampling KL estimate sum_k q_k log(K q_k) averaged, and for
     the audit the picked index ``[B]`` and h_hat ``[B, K, 4]``).
     """
     cand = dist.sample((k,)).transpose(0, 1)                              # [B, K, D]
-    adv = dist.log_prob(cand.transpose(0, 1)).transpose(0, 1) + dist.entropy()[:, None]   # danda's A_hat
-    hp, h_hat = hook.scores(obs_np, adv.cpu().numpy(), info, phi_s, candidates=cand.cpu().numpy())
+    adv = None
+    if danda == "soft":
+        adv = (dist.log_prob(cand.transpose(0, 1)).transpose(0, 1) + dist.entropy()[:, None]).cpu().numpy()
+    hp, h_hat = hook.scores(obs_np, adv, info, phi_s, candidates=cand.cpu().numpy())
     pick_logits = beta_t * hp
     pick = torch.distributions.Categorical(logits=pick_logits).sample()
     q = torch.softmax(pick_logits, -1)
@@ -426,6 +434,7 @@ class Audit:
 
     def __init__(self, args, run: Run, task, envs, hook, candidates: int = 0):
         self.hook = hook
+        self.candidates = candidates
         self.names = tuple(task.predicate_names)
         actions = [f"candidate {k}" for k in range(candidates)] if candidates else action_names(envs.envs[0])
         on = args.audit and (hook is not None or args.lam != 0)
@@ -440,7 +449,8 @@ class Audit:
         if self.log.decision_due(step):
             state_id = int(self.hook.memory.codes(obs[:1])[0])
             logits = torch.zeros(h_hat.shape[:2], device=h_hat.device) if logits is None else logits
-            self.log.decision(step, state_id, int(action[0]), logits[0], h_hat[0], beta)
+            self.log.decision(step, state_id, int(action[0]), logits[0], h_hat[0], beta,
+                              branch="sir" if self.candidates else "sample")
 
     def reward(self, step: int, reward, shaped, psi_s, info: dict, terminated, truncated) -> None:
         if self.log.reward_due(step):
@@ -472,7 +482,8 @@ def train(args: Args, task) -> dict:
     device = torch.device(args.device)
     n, T = args.num_envs, args.steps_per_update // args.num_envs
     batch = n * T
-    num_updates = args.total_steps // batch          # the budget is used in whole updates
+    num_updates = args.total_steps // batch          # the budget is used in whole updates ...
+    budget = num_updates * batch                     # ... so beta_t reaches 0 at the last update's last step
 
     envs = make_vector_env(task, n, args.seed, train=True, alpha=args.alpha_v)
     obs_space, act_space = envs.single_observation_space, envs.single_action_space
@@ -510,7 +521,7 @@ def train(args: Args, task) -> dict:
         else:
             obs, info = envs.reset(seed=args.seed)
             phi_s = vector_phi(info, n)               # Phi of the current observations
-            run.maybe_evaluate(0, policy, beta_schedule(args.beta0, 0, args.total_steps, args.beta_anneal))
+            run.maybe_evaluate(0, policy, beta_schedule(args.beta0, 0, budget, args.beta_anneal))
             first = 1
         psi_s = info.get("psi")                       # the predicates of the current observations (audit)
 
@@ -525,7 +536,7 @@ def train(args: Args, task) -> dict:
             # ---- collect a T-step rollout -----------------------------------------------------
             for t in range(T):
                 global_step += n
-                beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)
+                beta_t = beta_schedule(args.beta0, global_step, budget, args.beta_anneal)
                 obs_t = obs_tensor(obs, device)
                 with torch.no_grad():
                     head, value = agent(obs_t)
@@ -534,13 +545,16 @@ def train(args: Args, task) -> dict:
                     if hook is None:
                         action = dist.sample()
                     elif agent.discrete:
-                        hp, h_hat = hook.scores(obs, soft_advantage(head).cpu().numpy(), info, phi_s)
+                        # danda's A_hat: the memory's E[delta | s, a] (None), or pi's own soft advantage
+                        adv = soft_advantage(head).cpu().numpy() if args.danda == "soft" else None
+                        hp, h_hat = hook.scores(obs, adv, info, phi_s)
                         biased = hook.prior.bias_logits(head, hp, beta_t)
                         action = agent.dist(biased).sample()
                         kl_sum += kl_biased_vs_base(head, biased)    # a tensor: read out once per rollout
                         audit.decision(global_step, obs, action, head, h_hat, beta_t)      # Sec. III-D
                     elif beta_t > 0:
-                        action, kl, pick, h_hat = hp_resample(dist, obs, hook, info, phi_s, beta_t, args.hp_candidates)
+                        action, kl, pick, h_hat = hp_resample(dist, obs, hook, info, phi_s, beta_t, args.hp_candidates,
+                                                              args.danda)
                         kl_sum += kl
                         audit.decision(global_step, obs, pick, None, h_hat, beta_t)
                     else:

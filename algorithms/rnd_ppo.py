@@ -9,8 +9,9 @@ The exploration baseline of Sec. IV-B/IV-D.  It has no HP and no HR (beta0 = lam
         update the running mean/std of observations with the rollout's s'; x = clip((s' - mu) / sd, -5, 5)
         intrinsic reward  i_t = mean_j (f_hat(x)_j - f(x)_j)^2            (prediction error: high when new)
         normalise         i_t <- i_t / std of the running discounted intrinsic return
-        two value heads   V_E (extrinsic, episodic) and V_I (intrinsic, non-episodic: an episode end is
-                          never terminal for the bonus, we bootstrap from V_I(real final obs))
+        two value heads   V_E (extrinsic, episodic: cut at termination, bootstrapped at time limits) and
+                          V_I (intrinsic, non-episodic: the intrinsic GAE runs across episode ends as one
+                          stream, from the final state on to the next episode's first observation)
         advantages        A = A_E + c_t * A_I,  c_t = 0.25 annealed to 0 over the last 25% of the budget
         PPO epochs on A; value loss on both heads; predictor loss E[(f_hat(x) - f(x))^2] in the same step
 
@@ -94,6 +95,7 @@ def train(args: Args, task) -> dict:
     n, T = args.num_envs, args.steps_per_update // args.num_envs
     batch = n * T
     num_updates = args.total_steps // batch
+    budget = num_updates * batch                       # the steps actually taken: the weight reaches 0 there
 
     envs = make_vector_env(task, n, args.seed, train=True, alpha=args.alpha_v)
     obs_space, act_space = envs.single_observation_space, envs.single_action_space
@@ -153,8 +155,8 @@ def train(args: Args, task) -> dict:
                 # the real s' of every transition: the RND input, and V(s') where an episode ended
                 real = obs_tensor(real_next_obs(next_obs, info, done), device)
                 b_next[t] = real
-                if done.any():
-                    mask = torch.as_tensor(done, device=device)
+                if truncated.any():                     # V_E(real final obs) for the time-limit bootstrap
+                    mask = torch.as_tensor(truncated, device=device)
                     with torch.no_grad():
                         b_nextv[t, mask] = agent.value(real[mask])
                 obs = next_obs
@@ -180,15 +182,16 @@ def train(args: Args, task) -> dict:
             # ---- returns and advantages: extrinsic (episodic) and intrinsic (non-episodic) ------
             with torch.no_grad():
                 last_v = agent.value(obs_tensor(obs, device))
-            next_values = torch.cat([b_val[1:], last_v[None]])
-            next_values[b_trunc] = b_nextv[b_trunc]                       # extrinsic: bootstrap at time limits
-            adv_e, ret_e = gae(b_rew, b_val[..., 0], next_values[..., 0], b_term, b_trunc, args.gamma,
+            next_values = torch.cat([b_val[1:], last_v[None]])           # V of the next observation in the stream
+            # extrinsic (episodic): bootstrap V_E(real final obs) at time limits, cut at termination
+            next_ve = torch.where(b_trunc, b_nextv[..., 0], next_values[..., 0])
+            adv_e, ret_e = gae(b_rew, b_val[..., 0], next_ve, b_term, b_trunc, args.gamma, args.gae_lambda)
+            # intrinsic (non-episodic, Burda et al.): one stream across episode ends -- no terminal, no cut;
+            # after an episode ends, the next state of the stream is the next episode's first observation
+            never = torch.zeros_like(b_term)
+            adv_i, ret_i = gae(int_rew, b_val[..., 1], next_values[..., 1], never, never, args.int_gamma,
                                args.gae_lambda)
-            done_t = b_term | b_trunc
-            next_vi = torch.where(done_t, b_nextv[..., 1], next_values[..., 1])  # intrinsic: V_I(real s') always
-            adv_i, ret_i = gae(int_rew, b_val[..., 1], next_vi, torch.zeros_like(done_t), done_t,
-                               args.int_gamma, args.gae_lambda)
-            int_weight = rnd_weight_schedule(args.int_coef, global_step, args.total_steps, args.int_anneal)
+            int_weight = rnd_weight_schedule(args.int_coef, global_step, budget, args.int_anneal)
             advantages = adv_e + int_weight * adv_i
 
             # ---- the PPO update with two value heads and the predictor's distillation loss -----

@@ -253,13 +253,12 @@ def soft_td_target(reward: torch.Tensor, terminated: torch.Tensor, next_q1: torc
     return reward + gamma * (1.0 - terminated.float()) * soft_v
 
 
-def candidate_advantage(q1: torch.Tensor, q2: torch.Tensor, kappa: float) -> torch.Tensor:
-    """danda's A_hat for K candidates [B, K]: Q(s, a_k) - mean_j Q(s, a_j) - kappa * |Q1 - Q2|,
-    Q the mean of the twin critics (mean over the candidates: a Monte-Carlo V(s) under pi_theta),
-    |Q1 - Q2| their disagreement at that candidate.  With kappa = 0.5 the first and last terms
-    together are min(Q1, Q2), SAC's own pessimistic value."""
+def candidate_advantage(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
+    """danda's A_hat for K candidates [B, K]: Q(s, a_k) - mean_j Q(s, a_j), Q the mean of the twin
+    critics (the mean over the candidates is a Monte-Carlo V(s) under pi_theta).  danda's one risk
+    term, - kappa Var[delta(s, a_k)] (Sec. III-A), is added by the sub-score builder from the memory."""
     q = 0.5 * (q1 + q2)
-    return q - q.mean(dim=1, keepdim=True) - kappa * (q1 - q2).abs()
+    return q - q.mean(dim=1, keepdim=True)
 
 
 def sir_select(candidates: torch.Tensor, hp: torch.Tensor,
@@ -470,7 +469,8 @@ def train(args: Args, task) -> dict:
                     envs.close()
                     sys.exit(128 + flag.signum)
 
-            beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)
+            # beta_t of the decision that takes the run to agent step global_step + n_envs (0 at the budget's end)
+            beta_t = beta_schedule(args.beta0, global_step + n_envs, args.total_steps, args.beta_anneal)
 
             # ---- choose the action ------------------------------------------------------------
             if global_step < args.learning_starts:
@@ -486,7 +486,7 @@ def train(args: Args, task) -> dict:
                         # l.4: K candidates from pi_theta(.|s)
                         cand, _ = actor.sample(obs_t, args.num_candidates)                  # [B, K, D]
                         # l.5: HP(s, a_k); danda from the critics, sama/dana/bheda from the memory
-                        adv = candidate_advantage(*qf(obs_t, cand), args.kappa)
+                        adv = candidate_advantage(*qf(obs_t, cand))
                         hp, h_hat = hook.scores(obs, adv.cpu().numpy(), None, phi_s,
                                                 candidates=cand.cpu().numpy())
                         # l.6: SIR -- pick a_k with probability softmax(beta_t * HP)
@@ -496,7 +496,7 @@ def train(args: Args, task) -> dict:
                         # not in the pseudocode: audit the pick of sub-env 0 against the uniform base
                         if audit.decision_due(global_step):
                             audit.decision(global_step, int(hook.memory.codes(obs[:1])[0]), int(idx[0]),
-                                           torch.zeros(args.num_candidates), h_hat[0].cpu(), beta_t)
+                                           torch.zeros(args.num_candidates), h_hat[0].cpu(), beta_t, branch="sir")
 
             # l.7: act
             next_obs, rewards, terminated, truncated, info = envs.step(actions)

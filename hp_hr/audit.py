@@ -4,10 +4,15 @@ shaped reward was paid, recorded during training and explained afterwards.
 Training writes ``audit.jsonl`` in the run folder, one JSON object a line:
 
 * a ``header`` with the component names, action names, predicate names, alpha, gamma and lambda;
-* ``decision`` records: step, sub-env, a state id (the SimHash code of the observation), the chosen
-  action, its base probability pi(a|s) and biased probability pi'(a|s), each component's
-  contribution beta_t * w_k * h_hat_k(s, a), and log Z_s; by Sec. III-D
+* ``decision`` records of a *sampled* action (``branch`` "sample": A2C/PPO's draw from pi', "sir":
+  the pick among K candidates, "explore": Alg. 1 l.5's softmax draw): step, a state id (the SimHash
+  code of the observation), the chosen action, its base probability pi(a|s) and biased probability
+  pi'(a|s), each component's contribution beta_t * w_k * h_hat_k(s, a), and log Z_s; by Sec. III-D
   ``log pi'(a|s) - log pi(a|s) = sum_k contribution_k - log Z_s`` exactly;
+* ``decision`` records of Alg. 1 l.6's greedy argmax (``branch`` "greedy"): no probability moved
+  there, so the record explains the *margin* of the chosen action a over the runner-up b,
+  ``[Q(a) + beta_t HP(a)] - [Q(b) + beta_t HP(b)] = q_margin + sum_k beta_t w_k (h_hat_k(a) - h_hat_k(b))``
+  exactly, and ``q_choice``, the action argmax Q alone would have taken;
 * ``reward`` records: the training reward r, the shaped r', and the per-predicate increments
   ``lambda * alpha_j * (gamma * psi_j(s') - psi_j(s))`` whose sum is r' - r.
 
@@ -68,17 +73,36 @@ class AuditLog:
         return self.enabled and self.lam != 0.0 and self.alpha.size > 0 and step >= self._next_reward
 
     def decision(self, step: int, state_id: int, action: int, logits: torch.Tensor, h_hat: torch.Tensor,
-                 beta: float) -> None:
-        """Record one decision of sub-env 0: ``logits [A]`` of pi_theta, ``h_hat [A, 4]``."""
+                 beta: float, branch: str = "sample") -> None:
+        """Record one sampled decision of sub-env 0: ``logits [A]`` of pi_theta, ``h_hat [A, 4]``."""
         d = self.prior.decompose(logits[None], h_hat[None], beta)
         logp = torch.log_softmax(logits.double(), -1)
         a = int(action)
         contrib = d.contrib[0, a].tolist()
-        self._write({"kind": "decision", "step": int(step), "state": format(int(state_id), "x"),
+        self._write({"kind": "decision", "branch": branch, "step": int(step), "state": format(int(state_id), "x"),
                      "action": a, "beta": float(beta), "p_base": float(logp[a].exp()),
                      "p_prior": float((logp[a] + d.log_odds[0, a]).exp()),
                      "log_odds": float(d.log_odds[0, a]), "log_z": float(d.log_z[0]),
                      "components": dict(zip(COMPONENTS, contrib))})
+        self._next_decision = step + self.every
+
+    def greedy_decision(self, step: int, state_id: int, action: int, q: np.ndarray, h_hat: np.ndarray,
+                        beta: float) -> None:
+        """Record one argmax decision of sub-env 0 (Alg. 1 l.6): ``q [A]``, ``h_hat [A, 4]``; the named
+        contributions to the margin of the chosen action over the runner-up (see the module doc)."""
+        q = np.asarray(q, dtype=np.float64)
+        contrib = beta * np.asarray(h_hat, dtype=np.float64) * self.prior.w          # [A, 4]
+        score = q + contrib.sum(-1)
+        a = int(action)
+        if len(q) > 1:
+            others = np.delete(np.arange(len(q)), a)
+            b = int(others[np.argmax(score[others])])
+        else:
+            b = a
+        self._write({"kind": "decision", "branch": "greedy", "step": int(step), "state": format(int(state_id), "x"),
+                     "action": a, "beta": float(beta), "runner_up": b, "margin": float(score[a] - score[b]),
+                     "q_margin": float(q[a] - q[b]), "q_choice": int(np.argmax(q)),
+                     "components": dict(zip(COMPONENTS, (contrib[a] - contrib[b]).tolist()))})
         self._next_decision = step + self.every
 
     def reward(self, step: int, reward: float, shaped: float, psi_s: np.ndarray, psi_next: np.ndarray,
@@ -139,16 +163,29 @@ def _signed(items: dict, digits: int = 3) -> tuple[str, str]:
     return fmt(pos), fmt(neg)
 
 
+BRANCHES = {"sample": "drawn from pi'", "sir": "SIR pick among the candidates", "greedy": "greedy: argmax Q + beta HP",
+            "explore": "exploratory: drawn from softmax(Q/tau + beta HP)"}
+
+
 def explain_record(rec: dict, header: dict) -> str:
     """One readable line for a decision or reward record."""
     if rec["kind"] == "decision":
         names = header.get("action_names") or []
+
+        def name(a: int) -> str:
+            return f"{a} ({names[a]})" if a < len(names) else str(a)
+
         a = rec["action"]
-        aname = f"{a} ({names[a]})" if a < len(names) else str(a)
-        ratio = rec["p_prior"] / rec["p_base"] if rec["p_base"] > 0 else float("inf")
         pro, con = _signed(rec["components"])
-        return (f"step {rec['step']:>9}  state {rec['state']}: chose action {aname}; "
-                f"prior made it x{ratio:.2f} as likely (p {rec['p_base']:.3f} -> {rec['p_prior']:.3f}, "
+        branch = rec.get("branch", "sample")
+        head = f"step {rec['step']:>9}  state {rec['state']}: chose action {name(a)} [{BRANCHES.get(branch, branch)}]"
+        if branch == "greedy":
+            alone = ("the prior changed the choice: Q alone picks " + name(rec["q_choice"])
+                     if rec["q_choice"] != a else "Q alone picks it too")
+            return (f"{head}; margin {rec['margin']:+.3f} over runner-up {name(rec['runner_up'])} = Q "
+                    f"{rec['q_margin']:+.3f} + prior (beta {rec['beta']:.3f}), for: {pro}; against: {con}; {alone}")
+        ratio = rec["p_prior"] / rec["p_base"] if rec["p_base"] > 0 else float("inf")
+        return (f"{head}; prior made it x{ratio:.2f} as likely (p {rec['p_base']:.3f} -> {rec['p_prior']:.3f}, "
                 f"beta {rec['beta']:.3f}); for: {pro}; against: {con}; log Z {rec['log_z']:+.3f}")
     pro, con = _signed(rec["increments"], 4)
     terminal = " (terminal: Phi(s') = 0)" if rec.get("terminated") else ""
@@ -171,5 +208,8 @@ def explain(run_dir: str | Path, step: int | None = None, last: int | None = Non
 
 
 def check_record(rec: dict, tol: float = 1e-6) -> bool:
-    """True when a decision record's components minus log Z equal its log-odds change (Sec. III-D)."""
+    """True when a decision record adds up: a sampled decision's components minus log Z equal its
+    log-odds change (Sec. III-D); a greedy one's Q margin plus components equal its margin."""
+    if rec.get("branch") == "greedy":
+        return abs(rec["q_margin"] + sum(rec["components"].values()) - rec["margin"]) <= tol
     return abs(sum(rec["components"].values()) - rec["log_z"] - rec["log_odds"]) <= tol

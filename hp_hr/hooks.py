@@ -43,10 +43,11 @@ class PriorHook:
             self.memory = HashedMemory(obs_dim, bits=memory_bits, size=memory_size, seed=args.seed + 1,
                                        obs_scale=scale, action_low=action_space.low, action_high=action_space.high)
 
-    def raw(self, obs: np.ndarray, advantage: np.ndarray, info: dict | None = None,
+    def raw(self, obs: np.ndarray, advantage: np.ndarray | None, info: dict | None = None,
             phi_s: np.ndarray | None = None, candidates: np.ndarray | None = None) -> np.ndarray:
         """Raw sub-scores ``[B, A, 4]`` for the candidate actions (all discrete actions by default,
-        or per-state ``candidates [B, K, D]`` for continuous control)."""
+        or per-state ``candidates [B, K, D]`` for continuous control).  ``advantage`` is danda's A_hat
+        ``[B, A]``, or None for the memory's mean TD error of each (s, a)."""
         if candidates is None:
             stats = self.memory.query(obs, self.candidates, action_mix=self._cand_mix)
         else:
@@ -56,7 +57,7 @@ class PriorHook:
             la = lookahead_from_info(info, self.n_actions, len(obs))
         return raw_subscores(stats, advantage, self.eta, self.kappa, la[0], la[1], la[2], phi_s)
 
-    def scores(self, obs: np.ndarray, advantage: np.ndarray, info: dict | None = None,
+    def scores(self, obs: np.ndarray, advantage: np.ndarray | None, info: dict | None = None,
                phi_s: np.ndarray | None = None, candidates: np.ndarray | None = None,
                update: bool = True, numpy: bool = False):
         """(HP ``[B, A]``, h_hat ``[B, A, 4]``) as float32 tensors on the learner's device, or with

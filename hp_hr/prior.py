@@ -180,4 +180,4 @@ def kl_biased_vs_base(logits: torch.Tensor, biased_logits: torch.Tensor) -> torc
     """Mean KL(pi' || pi_theta) over the batch: how off-policy the HP-biased data is (Alg. 2 note)."""
     lp_b = torch.log_softmax(biased_logits, -1)
     lp = torch.log_softmax(logits, -1)
-    return (lp_b.exp() * (lp_b - lp)).sum(-1).mean()
+    return (lp_b.exp() * (lp_b - lp)).sum(-1).mean().clamp_min(0.0)   # >= 0; rounding gave -1e-10

@@ -613,7 +613,8 @@ def audit_figures(out: Path, groups, plt, bins: int = 5) -> list[str]:
             continue
         header = audits[0][1]
         comps = header.get("components") or ["sama", "dana", "bheda", "danda"]
-        dec = [rec for _, _, recs in audits for rec in recs if rec.get("kind") == "decision"]
+        # sampled decisions only: an argmax decision (DQN's greedy branch) moves no probability
+        dec = [rec for _, _, recs in audits for rec in recs if rec.get("kind") == "decision" and "log_odds" in rec]
         if dec:
             n_act = max(rec["action"] for rec in dec) + 1
             names = header.get("action_names") or []

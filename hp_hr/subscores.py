@@ -10,8 +10,10 @@ Sources, per candidate action:
   (``hp_hr/memory.py``);
 * ``violation`` and ``r_hat + max(dPhi, 0)`` come from the task's exact lookahead where it has one
   (Sokoban, MiniGrid: ``info["la_*"]``), otherwise from the memory's observed rates and means;
-* ``A_hat`` is supplied by the algorithm (Q - mean Q for DQN, the critics for SAC, the soft advantage
-  of the policy logits for A2C/PPO; README, "What each sub-score uses").
+* ``A_hat`` is supplied by the algorithm where it has one (Q - mean Q for DQN, the critics for SAC);
+  an algorithm without a Q function (A2C/PPO) passes ``advantage=None`` and danda reads the memory's
+  mean TD error of (s, a), E[delta | s, a] = E[r' + gamma V(s') - V(s) | s, a], which estimates
+  Q(s, a) - V(s) under the learner's own critic (README, "What each sub-score uses").
 
 The raw values are returned unnormalised; ``HeuristicPrior`` z-scores and clips them.
 eta and kappa are not given in the paper; our defaults (1.0, 0.5) are listed in the README.
@@ -23,14 +25,15 @@ import numpy as np
 from hp_hr.memory import SlotStats
 
 
-def raw_subscores(stats: SlotStats, advantage: np.ndarray, eta: float = 1.0, kappa: float = 0.5,
+def raw_subscores(stats: SlotStats, advantage: np.ndarray | None, eta: float = 1.0, kappa: float = 0.5,
                   la_reward: np.ndarray | None = None, la_phi: np.ndarray | None = None,
                   la_violation: np.ndarray | None = None, phi_s: np.ndarray | None = None) -> np.ndarray:
     """Raw sub-scores ``[B, A, 4]`` in the order (sama, dana, bheda, danda).
 
     ``stats`` and ``advantage`` are ``[B, A]``; the ``la_*`` lookahead arrays are ``[B, A]`` and
     ``phi_s`` is ``[B]`` (needed with the lookahead).  Lookahead, where given, replaces the memory's
-    estimates of the violation and of the progress.
+    estimates of the violation and of the progress.  ``advantage=None``: danda's A_hat is the memory's
+    mean TD error of each (s, a) (0 where the slot is empty).
     """
     var_delta = stats.delta_var
     if la_violation is not None:
@@ -45,7 +48,8 @@ def raw_subscores(stats: SlotStats, advantage: np.ndarray, eta: float = 1.0, kap
     raw[..., 0] = -var_delta - eta * violation              # sama
     raw[..., 1] = progress                                  # dana
     raw[..., 2] = 1.0 / np.sqrt(stats.count + 1.0) + stats.next_qvar    # bheda
-    raw[..., 3] = np.asarray(advantage, dtype=np.float64) - kappa * var_delta   # danda
+    a_hat = stats.delta_mean if advantage is None else np.asarray(advantage, dtype=np.float64)
+    raw[..., 3] = a_hat - kappa * var_delta                 # danda
     return raw
 
 

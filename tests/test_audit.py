@@ -2,6 +2,7 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
 import run
@@ -52,3 +53,27 @@ def test_explain_reads_a_partial_file_and_prints_named_components(tmp_path, caps
     out = capsys.readouterr().out
     assert "step       500" in out and "action 2 (stay)" in out
     json.loads((tmp_path / AUDIT_FILE).read_text().splitlines()[0])
+
+
+def test_a_greedy_decision_is_explained_by_its_margin_over_the_runner_up(tmp_path):
+    """Alg. 1 l.6 (DQN's argmax branch): Q(a) + beta HP(a) - [Q(b) + beta HP(b)] splits exactly into
+    the Q margin and the named prior contributions; the record says when the prior changed the choice."""
+    prior = HeuristicPrior((0.4, 0.3, 0.2, 0.1))
+    log = AuditLog(tmp_path, 10, prior, action_names=["left", "right", "stay"], max_records=10)
+    q = np.array([1.0, 0.9, -2.0])
+    h_hat = np.array([[-1.0, 0.0, 0.0, 0.0], [1.0, 1.0, 0.5, 0.0], [1.0, 1.0, 1.0, 1.0]])
+    beta = 0.5
+    score = q + beta * h_hat @ prior.w
+    chosen = int(np.argmax(score))
+    assert chosen == 1 and int(np.argmax(q)) == 0                  # the prior flips this decision
+    log.greedy_decision(0, 42, chosen, q, h_hat, beta)
+    log.close()
+    _, (rec,) = read_audit(tmp_path)
+    assert rec["branch"] == "greedy" and rec["runner_up"] == 0 and rec["q_choice"] == 0
+    assert rec["margin"] == pytest.approx(score[1] - score[0], abs=1e-12)
+    assert rec["q_margin"] == pytest.approx(-0.1, abs=1e-12)
+    assert rec["components"]["sama"] == pytest.approx(beta * 0.4 * 2.0, abs=1e-12)
+    assert check_record(rec)
+    line = explain(tmp_path)[0]
+    assert "chose action 1 (right) [greedy: argmax Q + beta HP]" in line
+    assert "over runner-up 0 (left)" in line and "the prior changed the choice: Q alone picks 0 (left)" in line

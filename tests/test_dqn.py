@@ -15,6 +15,9 @@ from scipy import stats
 
 import run as run_py
 from algorithms import dqn
+from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
+                      p_last, spy_on)
+from hp_hr.schedules import beta_schedule
 from hp_hr.cli import resolve
 from predicates import registry
 
@@ -83,22 +86,22 @@ def test_biased_selection_matches_softmax_q_over_tau_plus_beta_hp():
     beta, tau, n = 0.6, 0.5, 40_000
     rng = np.random.default_rng(3)
     # exploratory branch only (eps = 1): frequencies against the exact softmax, chi-square
-    a = dqn.select_actions(q.expand(n, 4), hp.expand(n, 4), beta, eps=1.0, tau=tau, rng=rng)
+    a, _ = dqn.select_actions(q.expand(n, 4), hp.expand(n, 4), beta, eps=1.0, tau=tau, rng=rng)
     p = torch.softmax(q.double() / tau + beta * hp.double(), -1)[0].numpy()
     p = p / p.sum()
     counts = np.bincount(a, minlength=4)
     assert stats.chisquare(counts, p * n).pvalue > 1e-3
     # greedy branch (eps = 0): argmax(Q + beta HP), which differs here from argmax Q
-    g = dqn.select_actions(q, hp, beta, eps=0.0, tau=tau, rng=rng)
+    g, _ = dqn.select_actions(q, hp, beta, eps=0.0, tau=tau, rng=rng)
     assert g[0] == int(torch.argmax(q + beta * hp)) == 3 and int(torch.argmax(q)) == 0
     # the mixture: eps * softmax + (1 - eps) * one-hot(greedy)
     eps = 0.3
-    a = dqn.select_actions(q.expand(n, 4), hp.expand(n, 4), beta, eps=eps, tau=tau, rng=rng)
+    a, _ = dqn.select_actions(q.expand(n, 4), hp.expand(n, 4), beta, eps=eps, tau=tau, rng=rng)
     mix = eps * p + (1 - eps) * np.eye(4)[3]
     mix = mix / mix.sum()
     assert stats.chisquare(np.bincount(a, minlength=4), mix * n).pvalue > 1e-3
     # without HP the exploratory branch is Boltzmann on Q/tau (plain dqn)
-    a = dqn.select_actions(q.expand(n, 4), None, 0.0, eps=1.0, tau=tau, rng=rng)
+    a, _ = dqn.select_actions(q.expand(n, 4), None, 0.0, eps=1.0, tau=tau, rng=rng)
     p0 = torch.softmax(q.double() / tau, -1)[0].numpy()
     p0 = p0 / p0.sum()
     assert stats.chisquare(np.bincount(a, minlength=4), p0 * n).pvalue > 1e-3
@@ -178,6 +181,75 @@ def test_h_dqn_prior_is_active_and_log_odds_decompose(tmp_path):
     assert len(active) >= 10
     assert max(float(r["kl_prior"]) for r in active) > 1e-4        # HP moves the behaviour policy
     assert max(float(r["audit_err"]) for r in active) < 1e-6       # sum of parts = log pi' - log pi
+
+
+# ---- the method's lines, through the real loop (the Corridor probe task of conftest.py) ------------
+
+def test_h_dqn_acts_by_alg1_l5_l6_with_the_prior(tmp_path):
+    """Alg. 1 l.5-6 in the real loop: with Q = 0 (no update yet, zero observations) and epsilon 0.5 the
+    last action is taken with probability 0.5 softmax(beta_t HP)[-1] + 0.5 [argmax(beta_t HP) is it],
+    beta_t the schedule's at the step each decision brings the run to (0 at the last one: then
+    argmax of equal values is action 0).  With beta0 = 0 the greedy branch never picks it."""
+    for beta0 in (1.0, 0.0):
+        args, task = corridor_args(dqn, "h-dqn", tmp_path / str(beta0), total_steps=2000, num_envs=4,
+                                   beta0=beta0, lam=0.0, weights="0,1,0,0", learning_starts=10 ** 6,
+                                   start_e=0.5, end_e=0.5, log_every=500)
+        dqn.train(args, task)
+        acts = np.array([int(a) for _, a in TAKEN])
+        assert len(acts) == 2000
+        betas = np.array([beta_schedule(beta0, s, 2000) for s in (np.arange(2000) // 4 + 1) * 4])
+        p = np.array([0.5 * p_last(b) + 0.5 * (b > 0) for b in betas])
+        assert binomial_ok((acts == N_ACTIONS - 1).sum(), p.sum(), (p * (1 - p)).sum()), beta0
+
+
+def test_the_replay_holds_the_shaped_reward(tmp_path):
+    """Alg. 1 l.8-9: D stores r' = r + lambda (gamma Phi(s') - Phi(s)), Phi(s') = 0 at termination and
+    the real final observation's Phi at a truncation, and ``terminated`` only for terminations."""
+    args, task = corridor_args(dqn, "h-dqn", tmp_path, total_steps=60, lam=0.7, gamma=0.9, learning_starts=20,
+                               batch_size=4)
+    box = {}
+    dqn.train(args, task, inspect=box)
+    rb = box["replay"]
+    t = np.arange(60)
+    k = t % CORRIDOR_LENGTH + 1
+    term = (k == CORRIDOR_LENGTH) & ((t // CORRIDOR_LENGTH) % 2 == 0)
+    expected = [corridor_shaped_reward(int(kk), bool(tt), 0.9, 0.7) for kk, tt in zip(k, term)]
+    np.testing.assert_allclose(rb.rewards[:60, 0], expected, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(rb.terminated[:60, 0], term)
+    np.testing.assert_array_equal(rb.truncated[:60, 0], (k == CORRIDOR_LENGTH) & ~term)
+
+
+def test_warm_start_train_freq_and_target_copies_happen_on_schedule(tmp_path, monkeypatch):
+    """Not in Alg. 1 but in Sec. IV-D: no update before --learning-starts, then one every --train-freq
+    agent steps (l.10-11); Qbar <- Q every --target-update agent steps (l.12)."""
+    updates, copies = [], []
+    real_loss, real_load = dqn.F.smooth_l1_loss, dqn.QNetwork.load_state_dict
+
+    def loss_spy(*a, **kw):
+        updates.append(len(TAKEN))                    # the agent steps taken so far
+        return real_loss(*a, **kw)
+
+    def load_spy(self, *a, **kw):
+        copies.append(len(TAKEN))
+        return real_load(self, *a, **kw)
+
+    monkeypatch.setattr(dqn.F, "smooth_l1_loss", loss_spy)
+    monkeypatch.setattr(dqn.QNetwork, "load_state_dict", load_spy)
+    args, task = corridor_args(dqn, "h-dqn", tmp_path, total_steps=300, learning_starts=50, train_freq=4,
+                               target_update=70, batch_size=8)
+    dqn.train(args, task)
+    assert updates == [s for s in range(1, 301) if s >= 50 and s % 4 == 0]
+    assert copies == [0] + [s for s in range(1, 301) if s % 70 == 0]   # 0: the initial copy
+
+
+def test_logged_beta_follows_the_schedule_to_zero(tmp_path):
+    args, task = corridor_args(dqn, "h-dqn", tmp_path, total_steps=1000, learning_starts=100, log_every=100)
+    d = Path(dqn.train(args, task)["run_dir"])
+    rows = [r for r in read_csv(d / "train.csv") if r.get("beta", "") != ""]
+    assert [int(r["step"]) for r in rows] == list(range(100, 1001, 100))
+    for r in rows:
+        assert float(r["beta"]) == pytest.approx(beta_schedule(0.6, int(r["step"]), 1000), abs=1e-12)
+    assert float(rows[-1]["beta"]) == 0.0 and float(read_csv(d / "evals.csv")[-1]["beta"]) == 0.0
 
 
 # ---- learning check ---------------------------------------------------------------------------

@@ -280,8 +280,13 @@ def test_explain_on_a_real_h_dqn_run(tmp_path, capsys):
     rewards = [r for r in records if r["kind"] == "reward"]
     assert header["action_names"] == ["0", "1"] and header["predicates"] == ["upright", "centred"]
     assert 40 <= len(decisions) <= 50 and 40 <= len(rewards) <= 50   # bounded by --audit-records 50
-    assert all(check_record(r) for r in decisions)                  # components - log Z = log-odds change
-    assert any(abs(r["log_odds"]) > 1e-4 for r in decisions)        # the prior did move some decisions
+    assert all(check_record(r) for r in decisions)                  # each record adds up (module doc of audit.py)
+    explore = [r for r in decisions if r["branch"] == "explore"]    # Alg. 1 l.5: log-odds decomposed
+    greedy = [r for r in decisions if r["branch"] == "greedy"]      # Alg. 1 l.6: the margin decomposed
+    assert explore and greedy and len(explore) + len(greedy) == len(decisions)
+    assert any(abs(r["log_odds"]) > 1e-4 for r in explore)          # the prior did move some draws
+    for r in greedy:                                                # the chosen action beats the runner-up
+        assert r["margin"] >= 0 and r["runner_up"] != r["action"] and "log_odds" not in r
     for r in rewards:                                               # per-predicate increments sum to r' - r
         assert abs(sum(r["increments"].values()) - (r["shaped"] - r["reward"])) < 1e-5
     assert any(r["terminated"] for r in rewards) or len(rewards) < 50
@@ -289,6 +294,12 @@ def test_explain_on_a_real_h_dqn_run(tmp_path, capsys):
     assert run_py.main(["--explain", str(run_dir), "--last", "4"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 4 and any("chose action" in ln for ln in lines) and any("paid by" in ln for ln in lines)
+    assert run_py.main(["--explain", str(run_dir), "--step", str(greedy[0]["step"])]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if "chose action" in ln)
+    assert "[greedy: argmax Q + beta HP]" in line and "over runner-up" in line and "Q alone picks" in line
+    assert run_py.main(["--explain", str(run_dir), "--step", str(explore[0]["step"])]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if "chose action" in ln)
+    assert "[exploratory: drawn from softmax(Q/tau + beta HP)]" in line and "as likely" in line
     assert run_py.main(["--explain", str(run_dir), "--step", "500"]) == 0
     assert all(" 500 " in ln for ln in capsys.readouterr().out.strip().splitlines())
 

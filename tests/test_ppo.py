@@ -9,7 +9,9 @@ import torch
 
 import run as entry
 from algorithms import ppo
-from hp_hr.prior import HeuristicPrior, kl_biased_vs_base
+from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
+                      p_last, spy_on)
+from hp_hr.schedules import beta_schedule
 from hp_hr.runlog import run_dir
 from predicates.registry import all_tasks, get_task
 
@@ -69,22 +71,87 @@ def test_soft_advantage_is_log_pi_plus_entropy_and_centred():
     assert a_hat[0, 0] > a_hat[0, 1] > a_hat[0, 2]
 
 
-def test_sampling_distribution_is_softmax_of_biased_logits():
-    """The Alg. 2 l.4 line of the file -- Categorical(logits=bias_logits(logits, HP, beta)) -- draws
-    from softmax(logits + beta * HP), and its KL to pi_theta is the one logged."""
-    logits = torch.tensor([[0.5, 0.0, -0.5, 1.0]])
-    hp = torch.tensor([[1.0, -1.0, 0.5, -0.5]])
-    beta = 0.6
-    biased = HeuristicPrior().bias_logits(logits, hp, beta)
-    torch.manual_seed(0)
-    draws = torch.distributions.Categorical(logits=biased.expand(200_000, 4)).sample()
-    freq = torch.bincount(draws, minlength=4).float() / 200_000
-    target = torch.softmax(logits + beta * hp, -1)[0]
-    assert torch.allclose(freq, target, atol=4e-3)
-    assert not torch.allclose(freq, torch.softmax(logits, -1)[0], atol=4e-3)
-    kl = (target * (target.log() - torch.log_softmax(logits, -1)[0])).sum()
-    assert kl_biased_vs_base(logits, biased).item() == pytest.approx(kl.item(), abs=1e-6)
-    assert HeuristicPrior().bias_logits(logits, hp, 0.0) is logits          # beta = 0: untouched
+# ---- the method's lines, through the real loop (the Corridor probe task of conftest.py) ------------
+
+class RecordingAgent(ppo.ActorCritic):
+    made: list = []
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        RecordingAgent.made.append(self)
+
+
+def test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs(tmp_path, monkeypatch):
+    """Alg. 2 l.4: the *taken* actions follow pi' ∝ pi_theta exp(beta_t HP) in the formula's
+    proportion at every step's beta_t; the stored old log-probability is pi_theta's (the loss is
+    unchanged), so the first minibatch's ratio is exactly 1."""
+    losses = spy_on(monkeypatch, ppo, "policy_loss")
+    args, task = corridor_args(ppo, "h-ppo", tmp_path, total_steps=2048, num_envs=8, steps_per_update=2048,
+                               beta0=1.0, lam=0.0, weights="0,1,0,0")
+    ppo.train(args, task)                            # one rollout: every decision comes from the initial net
+    acts = np.array([int(a) for _, a in TAKEN])
+    assert len(acts) == 2048
+    steps = (np.arange(2048) // 8 + 1) * 8           # the agent step each decision brings the run to
+    p = np.array([p_last(beta_schedule(1.0, s, 2048)) for s in steps])
+    assert binomial_ok((acts == N_ACTIONS - 1).sum(), p.sum(), (p * (1 - p)).sum())
+    new_logp, old_logp = losses[0][0][0], losses[0][0][1]
+    torch.testing.assert_close(new_logp, old_logp)   # old log pi is pi_theta's, not pi''s
+    torch.testing.assert_close(old_logp, torch.full_like(old_logp, -np.log(N_ACTIONS)))
+
+
+def test_h_ppo_with_beta_zero_acts_from_pi_theta(tmp_path):
+    args, task = corridor_args(ppo, "h-ppo", tmp_path, total_steps=2048, num_envs=8, steps_per_update=2048,
+                               beta0=0.0, lam=0.0, weights="0,1,0,0")
+    ppo.train(args, task)
+    acts = np.array([int(a) for _, a in TAKEN])
+    assert binomial_ok((acts == N_ACTIONS - 1).sum(), 2048 / 3, 2048 * 2 / 9)
+
+
+@pytest.mark.parametrize("algo", ["pbrs-ppo", "h-ppo"])
+def test_the_shaped_reward_reaches_gae(algo, tmp_path, monkeypatch):
+    """Alg. 2 l.6-7: GAE receives r' = r + lambda (gamma Phi(s') - Phi(s)) with Phi(s') = 0 after a
+    termination and the real final observation's Phi after a truncation; at a truncation it
+    bootstraps V(real final observation), which on the Corridor differs from V(next first obs)."""
+    RecordingAgent.made.clear()
+    monkeypatch.setattr(ppo, "ActorCritic", RecordingAgent)
+    calls, real = [], ppo.gae
+
+    def spy(*a, **kw):                               # V(final obs) as the critic was at this GAE
+        with torch.no_grad():
+            calls.append((a, float(RecordingAgent.made[0].value(torch.ones(1, 4)))))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(ppo, "gae", spy)
+    args, task = corridor_args(ppo, algo, tmp_path, total_steps=64, num_envs=2, steps_per_update=64,
+                               lam=0.7, gamma=0.9)
+    ppo.train(args, task)
+    (rewards, values, next_values, terminated, truncated, *_), v_final = calls[0]
+    T = rewards.shape[0]
+    k = np.arange(T) % CORRIDOR_LENGTH + 1
+    term = (k == CORRIDOR_LENGTH) & ((np.arange(T) // CORRIDOR_LENGTH) % 2 == 0)
+    trunc = (k == CORRIDOR_LENGTH) & ~term
+    expected = [corridor_shaped_reward(int(kk), bool(tt), 0.9, 0.7) for kk, tt in zip(k, term)]
+    np.testing.assert_allclose(rewards.numpy(), np.repeat(np.array(expected)[:, None], 2, 1), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(terminated.numpy(), np.repeat(term[:, None], 2, 1))
+    np.testing.assert_array_equal(truncated.numpy(), np.repeat(trunc[:, None], 2, 1))
+    assert abs(v_final) > 1e-6
+    np.testing.assert_allclose(next_values.numpy()[trunc], v_final, rtol=1e-6)
+    np.testing.assert_allclose(next_values.numpy()[~term & ~trunc][:-2], 0.0, atol=1e-7)   # V(zeros) = 0
+
+
+def test_logged_beta_and_learning_rate_follow_their_schedules_to_zero(tmp_path):
+    """beta_t of each update is beta_schedule at its last step over the steps the run takes (whole
+    updates), so it is exactly 0 at the last update; the learning rate anneals lr0 (1 - (u - 1) / U)."""
+    args, task = corridor_args(ppo, "h-ppo", tmp_path, total_steps=5 * 64 + 30, num_envs=4, steps_per_update=64,
+                               minibatch_size=32, update_epochs=1)
+    d = Path(ppo.train(args, task)["run_dir"])
+    rows = [r for r in read_csv(d / "train.csv") if r.get("beta", "") != ""]
+    assert [int(r["step"]) for r in rows] == [64 * u for u in range(1, 6)]
+    for u, r in enumerate(rows, start=1):
+        assert float(r["beta"]) == pytest.approx(beta_schedule(0.6, 64 * u, 5 * 64), abs=1e-12)
+        assert float(r["learning_rate"]) == pytest.approx(3e-4 * (1 - (u - 1) / 5), rel=1e-9)
+    assert float(rows[-1]["beta"]) == 0.0
+    assert float(read_csv(d / "evals.csv")[-1]["beta"]) == 0.0
 
 
 # ---- equivalences, determinism, logs ------------------------------------------------------------
@@ -110,7 +177,8 @@ def test_same_seed_same_run_and_other_seed_differs(tmp_path):
 def test_kl_is_logged_positive_for_h_ppo_and_zero_for_ppo(tmp_path):
     h = read_csv(train_cli(tmp_path, "h-ppo", "CartPole-v1", *RUN) / "train.csv")
     rows = [r for r in h if r["kl_biased_vs_base"] != ""]
-    assert rows and all(float(r["kl_biased_vs_base"]) > 0 for r in rows if float(r["beta"]) > 0)
+    # the first rollout meets an empty memory (CartPole has no lookahead): every action scores alike there
+    assert rows and all(float(r["kl_biased_vs_base"]) > 0 for r in rows[1:] if float(r["beta"]) > 0)
     assert all(r["approx_kl"] != "" and r["clip_frac"] != "" for r in rows)
     base = read_csv(train_cli(tmp_path, "ppo", "CartPole-v1", *RUN) / "train.csv")
     assert set(metric(base, "kl_biased_vs_base")) == {0.0}

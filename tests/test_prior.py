@@ -69,8 +69,11 @@ def _chain_q_learning(anneal: bool) -> np.ndarray:
     """A chain of n states: action 1 moves right (reward 1 on reaching the end, which terminates),
     action 0 moves left and pays 0.01 at once -- tempting, but worth at most 0.2 in total, while
     the far reward is worth gamma^(n-2) > 0.77.  The prior pushes for action 0 in every state.
-    Behaviour is Alg. 1's: with prob. eps_t sample softmax(Q/tau + beta_t HP), else
-    argmax(Q + beta_t HP); eps_t decays slowly (GLIE) and beta_t is annealed to 0 (Lemma 2)."""
+    Behaviour is Alg. 1 l.5-6 as the DQN loop runs it (``algorithms/dqn.py: select_actions``, called
+    here on the table's row): with prob. eps_t a draw from softmax(Q/tau + beta_t HP), else
+    argmax(Q + beta_t HP); eps_t decays slowly (GLIE) and beta_t follows ``beta_schedule`` (Lemma 2).
+    The update is tabular Q-learning with the target of Alg. 1 l.10 (``td_target``)."""
+    from algorithms.dqn import select_actions, td_target
     n, gamma = 6, 0.95
     rng = np.random.default_rng(0)
     Q = np.zeros((n, 2))
@@ -87,18 +90,13 @@ def _chain_q_learning(anneal: bool) -> np.ndarray:
     for t in range(total):
         beta = beta_schedule(beta0, t, total) if anneal else beta0
         eps = 1.0 / np.sqrt(1.0 + t / 2000.0)
-        if rng.random() < eps:
-            logits = Q[s] / 1.0 + beta * hp
-            p = np.exp(logits - logits.max())
-            a = rng.choice(2, p=p / p.sum())
-        else:
-            a = int(np.argmax(Q[s] + beta * hp))
+        a = int(select_actions(Q[s][None], hp[None], beta, eps, 1.0, rng)[0][0])
         if a == 1:
             s2, r, done = s + 1, (1.0 if s + 1 == n - 1 else 0.0), s + 1 == n - 1
         else:
             s2, r, done = max(s - 1, 0), 0.01, False
         visits[s, a] += 1
-        target = r + (0.0 if done else gamma * Q[s2].max())
+        target = float(td_target(torch.tensor([r]), torch.tensor([float(done)]), torch.as_tensor(Q[s2][None]), gamma)[0])
         Q[s, a] += (target - Q[s, a]) / visits[s, a] ** 0.6
         # exploring starts: restart anywhere on the chain after the end or now and then
         s = int(rng.integers(0, n - 1)) if done or rng.random() < 0.05 else s2

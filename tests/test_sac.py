@@ -15,6 +15,9 @@ from gymnasium import spaces
 
 import run
 from algorithms import sac
+from conftest import CORRIDOR_LENGTH, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward, spy_on
+from hp_hr.hooks import PriorHook
+from hp_hr.schedules import beta_schedule
 from predicates.registry import all_tasks
 
 TINY = ["--total-steps", "400", "--learning-starts", "150", "--batch-size", "32", "--eval-every", "200",
@@ -209,14 +212,115 @@ def test_sir_approaches_tilted_distribution_as_k_grows():
     assert d1 > d2 > d8 > d64
 
 
-def test_candidate_advantage_is_centred_and_penalises_disagreement():
+def test_candidate_advantage_is_centred_and_carries_no_risk_term_of_its_own():
+    q1 = torch.tensor([[1.0, 2.0, 3.0]])
+    q2 = torch.tensor([[1.0, 4.0, 3.0]])                       # the critics disagree at candidate 1
+    adv = sac.candidate_advantage(q1, q2)
+    qm = torch.tensor([[1.0, 3.0, 3.0]])
+    torch.testing.assert_close(adv, qm - qm.mean())           # Q_bar - mean over candidates, nothing else
+    torch.testing.assert_close(adv.sum(), torch.tensor(0.0))
+
+
+def test_sac_danda_subtracts_the_td_variance_once(monkeypatch):
+    """Sec. III-A writes one risk term, - kappa Var[delta]: the raw danda that reaches the prior is
+    A_hat - kappa Var[delta] with A_hat the critics' centred value and nothing else."""
+    from hp_hr.memory import SlotStats
+    from hp_hr.subscores import raw_subscores
     q1 = torch.tensor([[1.0, 2.0, 3.0]])
     q2 = torch.tensor([[1.0, 4.0, 3.0]])
-    adv = sac.candidate_advantage(q1, q2, kappa=0.5)
-    qm = torch.tensor([[1.0, 3.0, 3.0]])
-    torch.testing.assert_close(adv, qm - qm.mean() - 0.5 * torch.tensor([[0.0, 2.0, 0.0]]))
-    # kappa = 0.5: Q_mean - 0.5 |Q1 - Q2| = min(Q1, Q2)
-    torch.testing.assert_close(adv + qm.mean(), torch.min(q1, q2))
+    var = np.array([[0.0, 2.0, 1.0]])
+    z = np.zeros((1, 3))
+    stats = SlotStats(count=z, delta_mean=z, delta_var=var, progress=z, violation=z, next_qvar=z)
+    raw = raw_subscores(stats, sac.candidate_advantage(q1, q2).numpy(), eta=1.0, kappa=0.5)
+    np.testing.assert_allclose(raw[0, :, 3], np.array([1.0, 3.0, 3.0]) - 7.0 / 3.0 - 0.5 * var[0], rtol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# the method's lines, through the real loop (the Corridor probe task of conftest.py)
+# ---------------------------------------------------------------------------------------------
+
+def test_h_sac_takes_the_sir_pick_among_its_candidates(tmp_path, monkeypatch):
+    """l.4-6: the taken action is one of the K candidates, picked with probability softmax(beta_t HP).
+    The prior is forced through the hook: HP = +1 for candidates with a > 0, -1 otherwise, so the
+    chance of a positive action is the softmax mass of the positive candidates at that step's beta_t."""
+    seen = []
+
+    def forced_scores(self, obs, advantage, info=None, phi_s=None, candidates=None, update=True, numpy=False):
+        hp = np.where(candidates[..., 0] > 0, 1.0, -1.0)                       # [B, K]
+        seen.append((candidates.copy(), hp))
+        h_hat = np.repeat(hp[..., None], 4, -1)
+        return torch.as_tensor(hp, dtype=torch.float32), torch.as_tensor(h_hat, dtype=torch.float32)
+
+    monkeypatch.setattr(PriorHook, "scores", forced_scores)
+    # batch larger than the budget: no update, the actor is the same at every decision
+    args, task = corridor_args(sac, "h-sac", tmp_path, continuous=True, total_steps=1200, num_envs=2,
+                               learning_starts=0, batch_size=5000, beta0=1.0, lam=0.0, num_candidates=8)
+    sac.train(args, task)
+    taken = np.array([float(a[0]) for _, a in TAKEN])
+    assert len(taken) == 1200 and len(seen) == 600 - 1          # the last decision has beta_t = 0: plain SAC
+    expected = var = 0.0
+    for i, (cand, hp) in enumerate(seen):
+        beta = beta_schedule(1.0, (i + 1) * 2, 1200)
+        q = np.exp(beta * hp)
+        q /= q.sum(-1, keepdims=True)
+        p_pos = (q * (cand[..., 0] > 0)).sum(-1)                                 # [B]
+        expected += p_pos.sum()
+        var += (p_pos * (1 - p_pos)).sum()
+        for b in range(2):                                      # the env got one of this state's candidates
+            assert np.isclose(cand[b, :, 0], taken[2 * i + b], atol=1e-6).any()
+    assert binomial_ok((taken[:-2] > 0).sum(), expected, var)
+
+
+def test_the_replay_holds_the_shaped_reward(tmp_path, monkeypatch):
+    """l.8-9: the replay receives r' with Phi(s') = 0 at termination and the real final Phi at truncation."""
+    calls, real = [], sac.ReplayBuffer.add
+
+    def add_spy(self, obs, actions, next_obs, **cols):
+        calls.append({k: np.array(v, copy=True) for k, v in cols.items()})
+        return real(self, obs, actions, next_obs, **cols)
+
+    monkeypatch.setattr(sac.ReplayBuffer, "add", add_spy)
+    args, task = corridor_args(sac, "h-sac", tmp_path, continuous=True, total_steps=40, learning_starts=10,
+                               batch_size=8, lam=0.7, gamma=0.9)
+    sac.train(args, task)
+    t = np.arange(40)
+    k = t % CORRIDOR_LENGTH + 1
+    term = (k == CORRIDOR_LENGTH) & ((t // CORRIDOR_LENGTH) % 2 == 0)
+    expected = [corridor_shaped_reward(int(kk), bool(tt), 0.9, 0.7) for kk, tt in zip(k, term)]
+    np.testing.assert_allclose([float(c["reward"][0]) for c in calls], expected, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal([bool(c["terminated"][0]) for c in calls], term)
+
+
+def test_the_temperature_moves_towards_the_target_entropy(tmp_path):
+    """l.14: minimising -log(alpha) (log pi + target), target = -action_dim, one Adam step moves log alpha
+    by lr against the sign of (entropy - target): the first logged alpha is exp(-+ lr)."""
+    args, task = corridor_args(sac, "sac", tmp_path, continuous=True, total_steps=80, learning_starts=40,
+                               batch_size=16, log_every=1)
+    d = sac.train(args, task)["run_dir"]
+    rows = [r for r in _rows(d) if r.get("alpha", "") != ""]
+    first = rows[0]
+    sign = np.sign(float(first["entropy"]) - (-1.0))
+    assert sign != 0
+    assert float(first["alpha"]) == pytest.approx(math.exp(-3e-4 * sign), rel=1e-6)
+    # and it keeps moving that way while the entropy stays on the same side of the target
+    alphas = [float(r["alpha"]) for r in rows[:10]]
+    assert all((b - a) * -sign > 0 for a, b in zip(alphas, alphas[1:]))
+
+
+def test_logged_beta_follows_the_schedule_to_zero(tmp_path):
+    args, task = corridor_args(sac, "h-sac", tmp_path, continuous=True, total_steps=300, learning_starts=50,
+                               batch_size=16, log_every=50, num_candidates=4)
+    d = sac.train(args, task)["run_dir"]
+    rows = [r for r in _rows(d) if r.get("beta_t", "") != ""]
+    assert [int(r["step"]) for r in rows] == list(range(50, 301, 50))
+    for r in rows:
+        assert float(r["beta_t"]) == pytest.approx(beta_schedule(0.6, int(r["step"]), 300), abs=1e-12)
+    assert float(rows[-1]["beta_t"]) == 0.0
+
+
+def _rows(run_dir) -> list[dict]:
+    with open(f"{run_dir}/train.csv") as fh:
+        return list(csv.DictReader(fh))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -225,7 +225,7 @@ def test_explain_on_a_real_hsac_run_and_a_box2d_resume(tmp_path, capsys):
     assert len(lines) == 6
     assert run_py.main(["--explain", str(run_dir), "--step", str(decisions[0]["step"])]) == 0
     out = capsys.readouterr().out
-    assert re.search(r"chose action \d+ \(candidate \d+ of 16\); prior made it x[\d.]+ as likely", out)
+    assert re.search(r"chose action \d+ \(candidate \d+ of 16\) \[SIR pick among the candidates\]; prior made it x[\d.]+ as likely", out)
     assert "for:" in out and "against:" in out
     assert run_py.main(["--explain", str(run_dir), "--step", str(rewards[-1]["step"])]) == 0
     assert "paid by:" in capsys.readouterr().out
