@@ -1,0 +1,193 @@
+"""Do the tests bite?  Break each line that carries the method, one at a time, and watch a test fail.
+
+    python tests/mutations.py              # every mutation; prints one line each and "caught K of N"
+    python tests/mutations.py --list       # the mutations, without running anything
+    python tests/mutations.py --only NAME  # some of them (comma-separated names)
+
+Each mutation replaces one exact piece of text in one file of a temporary copy of the tree, checks
+that the file still compiles (a mutation that breaks the syntax would be "caught" for nothing),
+and runs the fast tests named beside it there.  It is *caught* when at least one of them fails.
+The exit status is 0 only when every mutation is caught.  Not collected by pytest (no ``test_``
+prefix); about five minutes on two cores.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SKIP = {".git", "runs", "results", ".venv", ".venv-ci", "__pycache__", ".pytest_cache", ".hypothesis"}
+
+
+@dataclass(frozen=True)
+class Mutation:
+    name: str
+    what: str              # the line of the paper it breaks, in words
+    path: str
+    old: str
+    new: str
+    tests: tuple[str, ...]  # pytest node ids or "file::-k expression" selections
+
+
+M = Mutation
+MUTATIONS = (
+    # ---- the four of the issue ---------------------------------------------------------------
+    M("ppo-samples-pi-theta", "Alg. 2 l.4 (PPO): sample from pi_theta instead of pi'", "algorithms/ppo.py",
+      "action = agent.dist(biased).sample()", "action = dist.sample()",
+      ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",)),
+    M("a2c-samples-pi-theta", "Alg. 2 l.4 (A2C): sample from pi_theta instead of pi'", "algorithms/a2c.py",
+      "action = agent.dist(biased).sample()", "action = dist.sample()",
+      ("tests/test_a2c.py::test_h_a2c_acts_from_pi_prime",)),
+    M("dqn-selects-without-hp", "Alg. 1 l.5-6: select without beta_t HP", "algorithms/dqn.py",
+      "select_actions(q, hp, beta_t, eps, tau, rng)", "select_actions(q, None, 0.0, eps, tau, rng)",
+      ("tests/test_dqn.py::test_h_dqn_acts_by_alg1_l5_l6_with_the_prior",)),
+    M("sac-takes-first-candidate", "H-SAC l.6: always the first of the K candidates", "algorithms/sac.py",
+      "chosen, _, idx = sir_select(cand, hp.to(device), beta_t)",
+      "chosen, _, idx = sir_select(cand, hp.to(device), beta_t); chosen = cand[:, 0]",
+      ("tests/test_sac.py::test_h_sac_takes_the_sir_pick_among_its_candidates",)),
+    M("ppo-stores-pi-prime-logp", "Alg. 2's unchanged loss: store log pi'(a|s) as the old log-prob",
+      "algorithms/ppo.py", "logp = dist.log_prob(action)",
+      "logp = (agent.dist(biased) if hook is not None and agent.discrete else dist).log_prob(action)",
+      ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",)),
+    # ---- the prior (Sec. III-A) --------------------------------------------------------------
+    M("prior-no-clip", "Sec. III-A: drop the clip of the z-scores to [-1, 1]", "hp_hr/prior.py",
+      "return np.minimum(h_hat, self.clip, out=h_hat)", "return (x - self.norm.mean) / self.norm.std",
+      ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",)),
+    M("prior-no-zscore", "Sec. III-A: drop the online z-score (clip the raw sub-scores)", "hp_hr/prior.py",
+      "h_hat = (x - self.norm.mean) / self.norm.std", "h_hat = x.copy()",
+      ("tests/test_dqn.py::test_h_dqn_acts_by_alg1_l5_l6_with_the_prior",)),
+    M("dana-wrong-sign", "Sec. III-A: dana with the wrong sign", "hp_hr/subscores.py",
+      "raw[..., 1] = progress", "raw[..., 1] = -progress",
+      ("tests/test_a2c.py::test_h_a2c_acts_from_pi_prime",)),
+    M("prior-beta-twice", "Sec. III-A: logits + 2 beta_t HP", "hp_hr/prior.py",
+      "return logits + beta * hp", "return logits + 2 * beta * hp",
+      ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",)),
+    M("sac-danda-double-risk", "Sec. III-A: H-SAC's danda with a second risk term", "algorithms/sac.py",
+      "return q - q.mean(dim=1, keepdim=True)", "return q - q.mean(dim=1, keepdim=True) - 0.5 * (q1 - q2).abs()",
+      ("tests/test_sac.py::test_candidate_advantage_is_centred_and_carries_no_risk_term_of_its_own",)),
+    # ---- the schedule (Sec. III-C) -------------------------------------------------------------
+    M("beta-anneals-over-65", "Sec. III-C: anneal over the last 65% instead of 35%", "hp_hr/schedules.py",
+      "start = (1.0 - anneal_frac) * total", "start = anneal_frac * total",
+      ("tests/test_schedules.py",)),
+    M("ppo-beta-ends-early", "Sec. III-C: PPO's beta_t over the nominal budget (not 0 at the last update)",
+      "algorithms/ppo.py", "beta_t = beta_schedule(args.beta0, global_step, budget, args.beta_anneal)",
+      "beta_t = beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal)",
+      ("tests/test_ppo.py::test_logged_beta_and_learning_rate_follow_their_schedules_to_zero",)),
+    # ---- the shaping (Sec. III-B) --------------------------------------------------------------
+    M("terminal-phi-not-zeroed", "Sec. III-B: Phi(s') kept at termination", "hp_hr/potential.py",
+      "    phi[terminated] = 0.0\n", "",
+      ("tests/test_ppo.py::test_the_shaped_reward_reaches_gae",)),
+    M("shaping-gamma-one", "Sec. III-B: shaping with gamma = 1", "hp_hr/potential.py",
+      "return reward + lam * (gamma * np.asarray(phi_next) - np.asarray(phi_s))",
+      "return reward + lam * (np.asarray(phi_next) - np.asarray(phi_s))",
+      ("tests/test_dqn.py::test_the_replay_holds_the_shaped_reward",)),
+    M("ppo-learns-unshaped", "Alg. 2 l.6: GAE on r instead of r'", "algorithms/ppo.py",
+      "b_rew[t] = torch.as_tensor(r_shaped, dtype=torch.float32, device=device)",
+      "b_rew[t] = torch.as_tensor(reward, dtype=torch.float32, device=device)",
+      ("tests/test_ppo.py::test_the_shaped_reward_reaches_gae",)),
+    M("sac-stores-unshaped", "H-SAC l.8-9: the replay stores r instead of r'", "algorithms/sac.py",
+      "rb.add(obs, actions, real_next_obs(next_obs, info, done), reward=r_shaped,",
+      "rb.add(obs, actions, real_next_obs(next_obs, info, done), reward=rewards,",
+      ("tests/test_sac.py::test_the_replay_holds_the_shaped_reward",)),
+    # ---- the learners around the hooks ---------------------------------------------------------
+    M("dqn-no-warm-start", "Sec. IV-D: DQN updates before the warm-start ends", "algorithms/dqn.py",
+      "if global_step >= args.learning_starts and len(rb) > N:", "if len(rb) > N:",
+      ("tests/test_dqn.py::test_warm_start_train_freq_and_target_copies_happen_on_schedule",)),
+    M("dqn-train-every-step", "DQN: one update every step instead of every train_freq", "algorithms/dqn.py",
+      "n_updates = global_step // args.train_freq - (global_step - N) // args.train_freq", "n_updates = N",
+      ("tests/test_dqn.py::test_warm_start_train_freq_and_target_copies_happen_on_schedule",)),
+    M("dqn-target-every-step", "Alg. 1 l.12: Qbar <- Q at every step", "algorithms/dqn.py",
+      "if global_step // args.target_update > (global_step - N) // args.target_update:", "if True:",
+      ("tests/test_dqn.py::test_warm_start_train_freq_and_target_copies_happen_on_schedule",)),
+    M("a2c-entropy-sign", "Alg. 2 l.10: the entropy bonus with the wrong sign", "algorithms/a2c.py",
+      "loss = pg_loss + args.vf_coef * v_loss - args.ent_coef * entropy",
+      "loss = pg_loss + args.vf_coef * v_loss + args.ent_coef * entropy",
+      ("tests/test_a2c.py::test_the_update_is_alg2_loss_computed_by_hand",)),
+    M("ppo-no-lr-annealing", "PPO: the learning rate not annealed", "algorithms/ppo.py",
+      "lr = args.learning_rate * (1.0 - (update - 1) / num_updates) if args.anneal_lr else args.learning_rate",
+      "lr = args.learning_rate",
+      ("tests/test_ppo.py::test_logged_beta_and_learning_rate_follow_their_schedules_to_zero",)),
+    M("sac-temperature-sign", "SAC l.14: the temperature loss with the wrong sign", "algorithms/sac.py",
+      "alpha_loss = -(log_alpha * (logp.detach() + target_entropy)).mean()",
+      "alpha_loss = (log_alpha * (logp.detach() + target_entropy)).mean()",
+      ("tests/test_sac.py::test_the_temperature_moves_towards_the_target_entropy",)),
+    M("rnd-intrinsic-episodic", "RND: the intrinsic GAE cut at episode ends", "algorithms/rnd_ppo.py",
+      "adv_i, ret_i = gae(int_rew, b_val[..., 1], next_values[..., 1], never, never,",
+      "adv_i, ret_i = gae(int_rew, b_val[..., 1], next_values[..., 1], b_term, b_trunc,",
+      ("tests/test_rnd_ppo.py::test_intrinsic_gae_normalisation_and_combined_advantage",)),
+    M("rnd-no-intrinsic-advantage", "RND: the policy gets A_E only", "algorithms/rnd_ppo.py",
+      "advantages = adv_e + int_weight * adv_i", "advantages = adv_e + 0.0 * adv_i",
+      ("tests/test_rnd_ppo.py::test_intrinsic_gae_normalisation_and_combined_advantage",)),
+)
+
+
+def copy_tree(dst: Path) -> None:
+    def ignore(folder, names):
+        return [n for n in names if n in SKIP or n.endswith(".pyc")]
+    shutil.copytree(ROOT, dst, ignore=ignore, dirs_exist_ok=True)
+
+
+def run_one(m: Mutation, scratch: Path, pristine: Path) -> tuple[bool, str]:
+    """(caught, detail) for one mutation applied in ``scratch`` (a copy of ``pristine``)."""
+    target = scratch / m.path
+    original = (pristine / m.path).read_text()
+    if original.count(m.old) != 1:
+        return False, f"the text to replace occurs {original.count(m.old)} times in {m.path} (update this mutation)"
+    target.write_text(original.replace(m.old, m.new))
+    try:
+        compile(target.read_text(), str(target), "exec")
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
+        cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *m.tests]
+        out = subprocess.run(cmd, cwd=scratch, env=env, capture_output=True, text=True)
+    except SyntaxError as exc:
+        return False, f"the mutated file does not compile ({exc.msg}); fix the mutation"
+    finally:
+        target.write_text(original)
+    failed = [ln.split(" - ")[0].replace("FAILED ", "") for ln in out.stdout.splitlines() if ln.startswith("FAILED")]
+    if out.returncode == 1 and failed:
+        return True, failed[0]
+    if out.returncode == 0:
+        return False, "every selected test passed"
+    return False, f"pytest exited {out.returncode} without a failing test:\n" + out.stdout[-800:] + out.stderr[-800:]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--list", action="store_true", help="list the mutations and exit")
+    p.add_argument("--only", default="", help="comma-separated mutation names")
+    ns = p.parse_args(argv)
+    chosen = MUTATIONS
+    if ns.only:
+        names = {n.strip() for n in ns.only.split(",") if n.strip()}
+        unknown = names - {m.name for m in MUTATIONS}
+        if unknown:
+            print(f"--only: unknown mutation(s) {', '.join(sorted(unknown))}; see --list", file=sys.stderr)
+            return 2
+        chosen = tuple(m for m in MUTATIONS if m.name in names)
+    if ns.list:
+        for m in chosen:
+            print(f"{m.name:30s} {m.path:24s} {m.what}")
+        return 0
+    caught = 0
+    with tempfile.TemporaryDirectory(prefix="hp_hr-mutations-") as tmp:
+        scratch = Path(tmp) / "tree"
+        copy_tree(scratch)
+        for m in chosen:
+            t0 = time.perf_counter()
+            ok, detail = run_one(m, scratch, ROOT)
+            caught += ok
+            print(f"{'caught' if ok else 'MISSED':6s}  {m.name:30s} {time.perf_counter() - t0:5.1f} s  {m.what}"
+                  f"  -> {detail}", flush=True)
+    print(f"caught {caught} of {len(chosen)}")
+    return 0 if caught == len(chosen) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
