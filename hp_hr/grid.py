@@ -71,6 +71,26 @@ QUICK_TASKS = {
 }
 SECONDARY = ("pbrs-ppo", "rnd-ppo")             # Sec. V-B: the secondary baselines, where PPO runs
 
+# --protocol small: the reduced-budget replication that fits a CPU (README, "Results"): the paper's
+# ten seeds, evaluations every 5% of the budget; "also" are the extra columns (pbrs-ppo = HR only,
+# rnd-ppo) and "hp_only" the H-variants also run with --lam 0 (HP only, tag hp-only)
+SMALL_TASKS = {
+    "MiniGrid-DoorKey-5x5": {"budget": 150_000, "episodes": 20, "pairs": (("ppo", "h-ppo"), ("a2c", "h-a2c")),
+                             "also": ("pbrs-ppo",), "hp_only": ("h-ppo",)},
+    "Sokoban-7x7": {"budget": 300_000, "episodes": 20, "pairs": (("a2c", "h-a2c"), ("ppo", "h-ppo")),
+                    "also": ("pbrs-ppo",), "hp_only": ("h-ppo",)},
+    "LunarLander-v2": {"budget": 500_000, "episodes": 10, "pairs": (("ppo", "h-ppo"),),
+                       "also": ("pbrs-ppo", "rnd-ppo"), "hp_only": ()},
+    "CartPole-v1": {"budget": 50_000, "episodes": 10, "pairs": (("dqn", "h-dqn"),), "also": (), "hp_only": ("h-dqn",)},
+    "Pendulum-v1": {"budget": 20_000, "episodes": 10, "pairs": (("sac", "h-sac"),), "also": (), "hp_only": ()},
+}
+
+
+def small_flags(task: str) -> tuple[str, ...]:
+    spec = SMALL_TASKS[task]
+    return ("--no-early-stop", "--total-steps", str(spec["budget"]), "--eval-every", str(spec["budget"] // 20),
+            "--eval-episodes", str(spec["episodes"]))
+
 
 # --------------------------------------------------------------------------------------------
 # Jobs
@@ -174,7 +194,7 @@ def expand(algos: Sequence[str], tasks: Sequence[str], seeds: Sequence[int], fla
 
 def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], algos: Sequence[str] = (),
                   tasks: Sequence[str] = (), registry=None) -> tuple[list[Job], list[str]]:
-    """The jobs of ``--protocol paper|quick`` (optionally restricted by --algo / --env) and notes."""
+    """The jobs of ``--protocol paper|small|quick`` (optionally restricted by --algo / --env) and notes."""
     registry = registry or _registry()
     known = registry.all_tasks()
     notes = []
@@ -189,8 +209,11 @@ def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], 
             else:
                 notes.append(f"--protocol quick: {t} is not registered yet; left out")
         seeds = seeds or QUICK_SEEDS
+    elif name == "small":
+        plan = {t: (spec["pairs"], small_flags(t)) for t, spec in SMALL_TASKS.items()}
+        seeds = seeds or PAPER_SEEDS
     else:
-        raise UsageError(f"--protocol: expected 'paper' or 'quick', got {name!r}")
+        raise UsageError(f"--protocol: expected 'paper', 'small' or 'quick', got {name!r}")
     jobs = []
     for task, (pairs, pflags) in plan.items():
         if tasks and task not in tasks:
@@ -198,11 +221,15 @@ def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], 
         methods = [m for pair in pairs for m in pair]
         if name == "paper" and any(base == "ppo" for base, _ in pairs):
             methods += [m for m in SECONDARY if m in known[task].algos]
-        for algo in dict.fromkeys(methods):
+        variants = [(m, "", ()) for m in methods]
+        if name == "small":
+            variants += [(m, "", ()) for m in SMALL_TASKS[task]["also"]]
+            variants += [(m, "hp-only", ("--lam", "0")) for m in SMALL_TASKS[task]["hp_only"]]
+        for algo, tag, extra in dict.fromkeys(variants):
             if algos and algo not in algos:
                 continue
             for seed in seeds:
-                jobs.append(Job(algo, task, seed, "", tuple(pflags) + tuple(flags)))
+                jobs.append(Job(algo, task, seed, tag, tuple(pflags) + tuple(flags) + extra))
     if not jobs:
         raise UsageError(f"--protocol {name}: no run left after the --algo/--env filters")
     return _dedupe(jobs), notes
@@ -628,8 +655,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--algo", default="", help="comma-separated algorithms")
     p.add_argument("--env", default="", help="comma-separated tasks")
     p.add_argument("--seeds", default="", help="'paper' (the ten seeds of Sec. V-C) or e.g. 0,7,13 (default: 0)")
-    p.add_argument("--protocol", default="", choices=["", "paper", "quick"],
-                   help="paper: the 10 tasks x pairs x 10 seeds at the paper's budgets; quick: minutes on a laptop")
+    p.add_argument("--protocol", default="", choices=["", "paper", "small", "quick"],
+                   help="paper: the 10 tasks x pairs x 10 seeds at the paper's budgets; small: the reduced-budget "
+                        "replication of README 'Results' (10 seeds, CPU-sized budgets); quick: minutes on a laptop")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="runs at a time (default: the cores)")
     p.add_argument("--backend", default="local", choices=["local", "ray"])
     p.add_argument("--ray-address", default=None, help="address of a running Ray cluster (default: start a local one)")
@@ -688,7 +716,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                    for ab in ablations for tag, extra in ablation_variants(j.algo, ab)])
     else:
         if not algos or not tasks:
-            raise UsageError("a grid needs --algo a,b and --env t1[,t2] (or --protocol paper|quick)")
+            raise UsageError("a grid needs --algo a,b and --env t1[,t2] (or --protocol paper|small|quick)")
         jobs = expand(algos, tasks, seeds or (0,), passthrough, ablations)
     jobs, more = drop_unavailable(jobs)
     notes += more
