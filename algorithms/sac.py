@@ -15,7 +15,7 @@ follows the pseudocode below; each numbered line is marked in the code ("# l.7: 
      5                           HP_k = HP(s, a_k)   from critics, memory, predicates
      6                           a = a_k with probability softmax_k(beta_t * HP_k)
      7      s', r, terminated, truncated = env.step(a)
-     8      r' = r + lambda * (gamma * Phi(s') - Phi(s))            # Alg. 1 l.6 / Alg. 2 l.6
+     8      r' = r + lambda * (gamma * Phi(s') - Phi(s))            # Alg. 1 l.8 / Alg. 2 l.6
      9      store (s, a, r', s'_real, terminated) in D                s'_real: final obs at time limits
     10      sample B from D;  a' ~ pi_theta(.|s')
     11      y = r' + gamma * (1 - terminated) * (min_i Q_i'(s', a') - alpha * log pi_theta(a'|s'))
@@ -504,7 +504,7 @@ def train(args: Args, task) -> dict:
             run.track(rewards, terminated, truncated, global_step)
             done = np.logical_or(terminated, truncated)
 
-            # l.8: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s))  (Alg. 1 l.6)
+            # l.8: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s))  (Alg. 1 l.8)
             phi_next = next_potential(info, terminated, truncated)      # 0 on termination (DESIGN §2)
             r_shaped = shaped_reward(rewards, phi_s, phi_next, args.gamma, args.lam)
             # not in the pseudocode: audit sub-env 0's shaped reward, predicate by predicate
