@@ -5,7 +5,7 @@
     python run.py --algo ppo --env CartPole-v1 --total-steps 20000 # a quick one
     python run.py --help                                           # every algorithm and task
 
-Bad input exits with status 2 and one line that names the argument (hp_hr/cli.py: UsageError).
+Bad input exits with status 2 and one line that names the argument (runkeeper/cli.py: UsageError).
 """
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ def load_algorithm(name: str):
 
 def explain_main(argv: list[str]) -> int:
     """``run.py --explain RUN_DIR [--step N | --last K]``: the audit trail in words (Sec. III-D)."""
-    from hp_hr.audit import explain
+    from runkeeper.audit import explain
     parser = argparse.ArgumentParser(prog="run.py --explain")
     parser.add_argument("--explain", required=True, metavar="RUN_DIR", help="a run folder with audit.jsonl")
     group = parser.add_mutually_exclusive_group()
@@ -77,6 +77,32 @@ def explain_main(argv: list[str]) -> int:
     return 0
 
 
+def resolve_task(args, task):
+    """The task with the user's own predicate set swapped in (``--predicates``) and/or a seeded
+    fraction of its predicates corrupted (``--corrupt``, the stress test of Sec. VIII-A)."""
+    import dataclasses as dc
+
+    from runkeeper.cli import UsageError
+    if args.predicates:
+        from hp_hr.potential import load_predicates
+        try:
+            cls = load_predicates(args.predicates)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        task = dc.replace(task, predicates=cls, default_alpha=None,
+                          note=(task.note + "; " if task.note else "") + f"predicates from {args.predicates}")
+    if args.corrupt:
+        if not 0.0 < args.corrupt <= 1.0:
+            raise UsageError(f"--corrupt: expected a fraction in (0, 1], got {args.corrupt}")
+        if not task.predicate_names:
+            raise UsageError(f"--corrupt: {task.name} has no predicates to corrupt")
+        from protocol.corrupt import corrupt_predicates
+        factory = corrupt_predicates(task.predicates, args.corrupt, args.seed)
+        task = dc.replace(task, predicates=factory, note=(task.note + "; " if task.note else "")
+                          + f"corrupted (inverted) predicates: {', '.join(factory().corrupted)}")
+    return task
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     pre = argparse.ArgumentParser(add_help=False)
@@ -87,13 +113,13 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     torch.set_num_threads(max(1, known.threads))
 
-    from hp_hr.cli import CommonArgs, UsageError, add_dataclass_args, from_namespace, resolve, resolve_task
+    from runkeeper.cli import CommonArgs, UsageError, add_dataclass_args, from_namespace, resolve
 
     if any(a.startswith("--explain") for a in argv):
         return explain_main(argv)
 
     if "," in known.algo or any(a.startswith(("--seeds", "--protocol", "--report")) for a in argv):
-        from hp_hr import grid
+        from protocol import grid
         try:
             return grid.main(argv)
         except UsageError as exc:

@@ -30,14 +30,14 @@ import torch.nn as nn
 
 from algorithms.ppo import (ActorCritic, Audit, Keeper, check_room, env_action, gae, greedy_policy, hp_resample,
                             obs_tensor, soft_advantage)
-from hp_hr.checkpoint import NonFiniteError
-from hp_hr.cli import CommonArgs, UsageError, arg
-from hp_hr.envs import final_info_field, make_vector_env, real_next_obs
+from runkeeper.checkpoint import NonFiniteError
+from runkeeper.cli import CommonArgs, UsageError, arg
+from runkeeper.envs import final_info_field, make_vector_env, real_next_obs
 from hp_hr.potential import next_potential, shaped_reward, vector_phi
 from hp_hr.prior import kl_biased_vs_base
-from hp_hr.runlog import Run
+from runkeeper.runlog import Run
 from hp_hr.schedules import beta_schedule
-from hp_hr.seeding import seed_everything
+from runkeeper.seeding import seed_everything
 
 
 @dataclass

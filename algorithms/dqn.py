@@ -60,7 +60,7 @@ Not in Alg. 1, but needed for runs of hours (docs/dqn.md, "Reliability"):
   normaliser and memory, every random generator, the pickled envs with the current observation,
   the log state and the audit trail's length.  The same command continues the run bit for bit
   where the envs can be restored (classic control, MiniGrid, Sokoban); ALE, Box2D and procgen envs
-  cannot (hp_hr/checkpoint.py), so they start new episodes on resume and the run goes on;
+  cannot (runkeeper/checkpoint.py), so they start new episodes on resume and the run goes on;
 * the non-finite guard: the loss and the gradient norm of every update, the parameters at every
   evaluation and checkpoint; a failure stops the run with summary.json status "failed";
 * the audit trail of Sec. III-D (``audit.jsonl``): sampled decisions of sub-env 0 (the exploratory
@@ -80,20 +80,19 @@ import torch.nn as nn
 import torch.nn.functional as F
 from gymnasium import spaces
 
-from hp_hr.audit import AuditLog
-from hp_hr.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_output_dir, check_parameters,
+from runkeeper.audit import AuditLog
+from runkeeper.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_output_dir, check_parameters,
                               env_state, load_checkpoint, rng_state, save_checkpoint, set_env_state,
                               set_rng_state)
-from hp_hr.cli import CommonArgs, UsageError, arg
-from hp_hr.envs import action_names, make_vector_env, real_next_obs
+from runkeeper.cli import CommonArgs, UsageError, arg
+from runkeeper.envs import action_names, make_vector_env, real_next_obs
 from hp_hr.hooks import PriorHook
-from hp_hr.networks import encoder, layer_init
+from runkeeper.networks import encoder, layer_init
 from hp_hr.potential import PredicateWrapper, final_info_field, next_potential, shaped_reward, vector_phi
 from hp_hr.prior import kl_biased_vs_base
-from hp_hr.runlog import Run
+from runkeeper.runlog import Run
 from hp_hr.schedules import beta_schedule, epsilon_schedule, tau_schedule
-from hp_hr.seeding import seed_everything
-from hp_hr.task import Task
+from runkeeper.seeding import seed_everything
 
 
 # =============================================================================================
@@ -271,7 +270,7 @@ def td_target(rewards: torch.Tensor, terminated: torch.Tensor, next_q: torch.Ten
 # Plumbing: input checks
 # =============================================================================================
 
-def validate(args: Args, task: Task) -> None:
+def validate(args: Args, task) -> None:
     if task.action != "discrete":
         raise UsageError(f"--algo {args.algo}: needs discrete actions, but {task.name} has continuous ones; use sac/h-sac")
     for name in ("buffer_size", "batch_size", "target_update", "train_freq", "num_envs", "log_every"):
@@ -322,7 +321,7 @@ RESUME_MAY_CHANGE = ("resume", "fresh", "quiet", "device", "threads", "checkpoin
 CHECKPOINT_FORMAT = 1
 
 
-def train(args: Args, task: Task, inspect: dict | None = None) -> dict:
+def train(args: Args, task, inspect: dict | None = None) -> dict:
     """Train one run (or continue an interrupted one); returns the run's summary (with ``run_dir``).
     ``inspect``, when given (tests), receives the replay buffer, the network and the hook at the end."""
     # ---- not in Alg. 1: seeding, envs, run folder ------------------------------------------

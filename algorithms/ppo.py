@@ -56,17 +56,17 @@ import torch
 import torch.nn as nn
 from gymnasium import spaces
 
-from hp_hr.audit import AuditLog
-from hp_hr.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_output_dir, check_parameters,
+from runkeeper.audit import AuditLog
+from runkeeper.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_output_dir, check_parameters,
                               env_state, load_checkpoint, rng_state, save_checkpoint, set_env_state, set_rng_state)
-from hp_hr.cli import CommonArgs, UsageError, arg
-from hp_hr.envs import action_names, final_info_field, make_vector_env, real_next_obs
-from hp_hr.networks import encoder, layer_init
+from runkeeper.cli import CommonArgs, UsageError, arg
+from runkeeper.envs import action_names, final_info_field, make_vector_env, real_next_obs
+from runkeeper.networks import encoder, layer_init
 from hp_hr.potential import next_potential, shaped_reward, vector_phi
 from hp_hr.prior import kl_biased_vs_base
-from hp_hr.runlog import Run
+from runkeeper.runlog import Run
 from hp_hr.schedules import beta_schedule
-from hp_hr.seeding import seed_everything
+from runkeeper.seeding import seed_everything
 
 
 @dataclass
@@ -426,7 +426,7 @@ class Keeper:
 class Audit:
     """Sec. III-D: the bounded audit trail (``audit.jsonl``) of sub-env 0's decisions and shaped rewards.
 
-    A thin layer over ``hp_hr.audit.AuditLog`` that knows this family's inputs: the state id is the
+    A thin layer over ``runkeeper.audit.AuditLog`` that knows this family's inputs: the state id is the
     SimHash code of the observation, the base logits are pi_theta's (discrete) or uniform over the K
     candidates (continuous resampling: pi_theta drew them, the prior picks one).  It reads what the
     loop computed anyway and draws no random numbers.  On when the prior or the shaping is.

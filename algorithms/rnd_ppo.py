@@ -31,14 +31,14 @@ import torch.nn as nn
 from algorithms import ppo
 from algorithms.ppo import (ActorCritic, Keeper, check_room, env_action, gae, greedy_policy, obs_tensor, policy_loss,
                             value_loss)
-from hp_hr.checkpoint import NonFiniteError
-from hp_hr.cli import arg
-from hp_hr.envs import make_vector_env, real_next_obs
-from hp_hr.networks import layer_init
+from runkeeper.checkpoint import NonFiniteError
+from runkeeper.cli import arg
+from runkeeper.envs import make_vector_env, real_next_obs
+from runkeeper.networks import layer_init
 from hp_hr.prior import RunningNorm
-from hp_hr.runlog import Run
+from runkeeper.runlog import Run
 from hp_hr.schedules import rnd_weight_schedule
-from hp_hr.seeding import seed_everything
+from runkeeper.seeding import seed_everything
 
 
 @dataclass

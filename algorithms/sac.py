@@ -67,19 +67,19 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from hp_hr.audit import AuditLog
-from hp_hr.checkpoint import (CHECKPOINT_FILE, NonFiniteError, SignalFlag, check_finite, check_output_dir,
+from runkeeper.audit import AuditLog
+from runkeeper.checkpoint import (CHECKPOINT_FILE, NonFiniteError, SignalFlag, check_finite, check_output_dir,
                               check_parameters, env_state, load_checkpoint, rng_state, save_checkpoint,
                               set_env_state, set_rng_state)
-from hp_hr.cli import CommonArgs, UsageError, arg
-from hp_hr.envs import make_vector_env, real_next_obs
+from runkeeper.cli import CommonArgs, UsageError, arg
+from runkeeper.envs import make_vector_env, real_next_obs
 from hp_hr.hooks import PriorHook
-from hp_hr.networks import encoder
+from runkeeper.networks import encoder
 from hp_hr.potential import PredicateWrapper, final_info_field, next_potential, shaped_reward, vector_phi
 from hp_hr.prior import kl_biased_vs_base
-from hp_hr.runlog import Run
+from runkeeper.runlog import Run
 from hp_hr.schedules import beta_schedule
-from hp_hr.seeding import seed_everything
+from runkeeper.seeding import seed_everything
 
 
 # =============================================================================================

@@ -52,7 +52,7 @@ SMOKE = {"ppo": (256, ["--num-envs", "4", "--steps-per-update", "128"]), "dqn": 
 def evaluate_sb3(model, task, seed: int, episodes: int) -> float:
     """SB3's final policy, evaluated as our ``Run.evaluate`` does (same envs, seeds, native reward)."""
     import gymnasium as gym
-    from hp_hr.runlog import EVAL_SEED_OFFSET
+    from runkeeper.runlog import EVAL_SEED_OFFSET
     envs = gym.vector.SyncVectorEnv([lambda: task.make_env(train=False, with_predicates=False)
                                      for _ in range(episodes)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     obs, _ = envs.reset(seed=seed + EVAL_SEED_OFFSET)

@@ -97,7 +97,7 @@ def print_machine(title: str) -> dict:
 
 
 class EvalClock:
-    """Wraps ``hp_hr.runlog.Run``'s ``evaluate`` (so that the time spent in evaluation can be
+    """Wraps ``runkeeper.runlog.Run``'s ``evaluate`` (so that the time spent in evaluation can be
     subtracted) and its ``start``/``finish`` (so that CPU time covers the same window as the
     summary's ``wall_s``: the first reset to the end)."""
 
@@ -110,7 +110,7 @@ class EvalClock:
     def install(cls) -> None:
         if cls._installed:
             return
-        from hp_hr import runlog
+        from runkeeper import runlog
         original = runlog.Run.evaluate
 
         def timed(self, policy):
@@ -139,7 +139,8 @@ def our_run_args(algo: str, env: str, seed: int, total: int, extra: list[str] | 
                  out: str | None = None):
     """(module, resolved Args, task) exactly as ``run.py`` builds them, with evaluation, logging
     extras and checkpoints turned down to a minimum so that training is what runs."""
-    from hp_hr.cli import add_dataclass_args, from_namespace, resolve, resolve_task
+    from run import resolve_task
+    from runkeeper.cli import add_dataclass_args, from_namespace, resolve
     from predicates.registry import get_task
     from run import ALGOS
     module = importlib.import_module(ALGOS[algo])

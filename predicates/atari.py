@@ -34,7 +34,7 @@ import gymnasium as gym
 import numpy as np
 
 from hp_hr.potential import PredicateSet
-from hp_hr.task import DISCRETE_ALGOS, Task
+from predicates.task import DISCRETE_ALGOS, Task
 
 #: window of the "no useless action loop" predicate, in agent steps
 LOOP_WINDOW = 32

@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 
 from hp_hr.potential import PredicateSet
-from hp_hr.task import CONTINUOUS_ALGOS, DISCRETE_ALGOS, Task
+from predicates.task import CONTINUOUS_ALGOS, DISCRETE_ALGOS, Task
 
 #: normalisers of the LunarLander predicates, in observation units
 LANDER_MAX_DIST = math.hypot(1.0, 1.5)     # |x| < 1 on screen, the lander starts near y = 1.4

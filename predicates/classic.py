@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 
 from hp_hr.potential import PredicateSet
-from hp_hr.task import CONTINUOUS_ALGOS, DISCRETE_ALGOS, Task
+from predicates.task import CONTINUOUS_ALGOS, DISCRETE_ALGOS, Task
 
 
 class CartPolePredicates(PredicateSet):

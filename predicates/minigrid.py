@@ -32,7 +32,7 @@ import gymnasium as gym
 import numpy as np
 
 from hp_hr.potential import PredicateSet
-from hp_hr.task import DISCRETE_ALGOS, Task
+from predicates.task import DISCRETE_ALGOS, Task
 
 # minigrid's action numbering (minigrid.core.actions.Actions)
 LEFT, RIGHT, FORWARD, PICKUP, DROP, TOGGLE, DONE = range(7)

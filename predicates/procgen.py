@@ -30,7 +30,7 @@ import gymnasium as gym
 import numpy as np
 
 from hp_hr.potential import PredicateSet
-from hp_hr.task import DISCRETE_ALGOS, Task
+from predicates.task import DISCRETE_ALGOS, Task
 
 AGENT_XY = (32.0, 39.5)
 COIN_MIN_PIXELS = 2

@@ -11,7 +11,7 @@ import importlib
 
 import gymnasium as gym
 
-from hp_hr.task import CONTINUOUS_ALGOS, DISCRETE_ALGOS, Task
+from predicates.task import CONTINUOUS_ALGOS, DISCRETE_ALGOS, Task
 
 # modules that hold the tasks' definitions, in the order --help lists them
 _FAMILIES = ("predicates.atari", "predicates.sokoban", "predicates.minigrid", "predicates.procgen",

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 from hp_hr.potential import PredicateSet
-from hp_hr.task import DISCRETE_ALGOS, Task
+from predicates.task import DISCRETE_ALGOS, Task
 
 
 def sokoban_psi(walls: np.ndarray, goals: np.ndarray, boxes, size: int) -> np.ndarray:

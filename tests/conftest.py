@@ -22,9 +22,9 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
-from hp_hr.cli import resolve  # noqa: E402
+from runkeeper.cli import resolve  # noqa: E402
 from hp_hr.potential import PredicateSet  # noqa: E402
-from hp_hr.task import Task  # noqa: E402
+from predicates.task import Task  # noqa: E402
 
 CORRIDOR_LENGTH = 5
 N_ACTIONS = 3
@@ -34,7 +34,7 @@ TAKEN: list[tuple[int, object]] = []
 
 class Corridor(gym.Env):
     """Episodes of ``CORRIDOR_LENGTH`` steps.  While an episode runs the observation is all zeros, so
-    every network built from ``hp_hr.networks.layer_init`` outputs its (zero) biases: pi_theta is
+    every network built from ``runkeeper.networks.layer_init`` outputs its (zero) biases: pi_theta is
     exactly uniform and Q and V are exactly 0 until the first update.  The final observation is all
     ones (a marker, so that V(real final obs) differs from V(next first obs)).  The reward of the step
     that brings the count to k is 0.1 k.  Even-numbered episodes (0, 2, ...) end *terminated*, odd

@@ -14,7 +14,7 @@ from algorithms import a2c
 from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
                       p_last, spy_on)
 from hp_hr.schedules import beta_schedule
-from hp_hr.runlog import run_dir
+from runkeeper.runlog import run_dir
 from predicates.registry import all_tasks, get_task
 
 RUN = ["--total-steps", "400", "--eval-every", "100", "--eval-episodes", "2", "--no-early-stop"]
@@ -191,7 +191,7 @@ def short_evaluate(self, policy):
 @pytest.mark.parametrize("task_name", list(all_tasks()))
 def test_cli_smoke_every_task(task_name, tmp_path, monkeypatch):
     """h-a2c on every task (a superset of a2c's code path), a2c on CartPole and MiniGrid-DoorKey-5x5."""
-    from hp_hr.runlog import Run
+    from runkeeper.runlog import Run
     monkeypatch.setattr(Run, "evaluate", short_evaluate)
     task = get_task(task_name)
     for algo in ("h-a2c", "a2c"):

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import run
-from hp_hr.audit import AUDIT_FILE, AuditLog, check_record, explain, read_audit
+from runkeeper.audit import AUDIT_FILE, AuditLog, check_record, explain, read_audit
 from hp_hr.prior import HeuristicPrior
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import run
-from hp_hr.cli import CommonArgs, UsageError, resolve
+from runkeeper.cli import CommonArgs, UsageError, resolve
 from predicates.registry import TaskError, get_task
 
 
@@ -94,7 +94,7 @@ def test_generic_gymnasium_id_runs_with_zero_potential():
 
 
 def test_own_predicates_from_a_file_swap_in():
-    from hp_hr.cli import resolve_task
+    from run import resolve_task
     task = resolve_task(CommonArgs(algo="h-ppo", env="CartPole-v1", predicates="examples/my_predicates.py:CalmPole"),
                         get_task("CartPole-v1"))
     assert task.predicate_names == ("calm", "upright")
@@ -108,7 +108,7 @@ def test_own_predicates_from_a_file_swap_in():
 
 
 def test_corrupt_inverts_a_seeded_subset_and_is_recorded():
-    from hp_hr.cli import resolve_task
+    from run import resolve_task
     clean = get_task("CartPole-v1")
     task = resolve_task(CommonArgs(env="CartPole-v1", corrupt=0.25, seed=7), clean)
     assert "corrupted (inverted) predicates:" in task.note

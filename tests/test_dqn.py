@@ -18,7 +18,7 @@ from algorithms import dqn
 from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
                       p_last, spy_on)
 from hp_hr.schedules import beta_schedule
-from hp_hr.cli import resolve
+from runkeeper.cli import resolve
 from predicates import registry
 
 

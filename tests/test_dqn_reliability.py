@@ -18,10 +18,10 @@ import torch
 
 import run as run_py
 from algorithms import dqn
-from hp_hr import checkpoint as ckpt_mod
-from hp_hr.audit import AUDIT_FILE, check_record, read_audit
-from hp_hr.checkpoint import CHECKPOINT_FILE, load_checkpoint
-from hp_hr.cli import UsageError, resolve
+from runkeeper import checkpoint as ckpt_mod
+from runkeeper.audit import AUDIT_FILE, check_record, read_audit
+from runkeeper.checkpoint import CHECKPOINT_FILE, load_checkpoint
+from runkeeper.cli import UsageError, resolve
 from predicates import registry
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,7 +45,7 @@ def folder(out: Path, algo: str) -> Path:
 def make_args(argv: list[str]) -> tuple[dqn.Args, object]:
     """Args as run.py builds them, from a list of flags."""
     import argparse
-    from hp_hr.cli import add_dataclass_args, from_namespace
+    from runkeeper.cli import add_dataclass_args, from_namespace
     parser = argparse.ArgumentParser()
     add_dataclass_args(parser, dqn.Args)
     args = from_namespace(dqn.Args, parser.parse_args(argv))
@@ -128,7 +128,7 @@ def test_sigterm_saves_and_exits_then_the_run_resumes_exactly(tmp_path, monkeypa
 
 
 def test_atari_resumes_with_new_episodes_and_finishes(tmp_path, monkeypatch, capsys):
-    # ALE's emulator is not restored exactly (hp_hr/checkpoint.py): the envs are reset on resume
+    # ALE's emulator is not restored exactly (runkeeper/checkpoint.py): the envs are reset on resume
     if "Pong-RAM" not in registry.task_names():
         pytest.skip("Pong-RAM is not registered")
     real_get = registry.get_task

@@ -1,5 +1,5 @@
 """Endpoints of Sec. V-D on hand-made curves, and the synthetic run folders the other protocol tests use
-(written exactly in the format of hp_hr/runlog.py)."""
+(written exactly in the format of runkeeper/runlog.py)."""
 from __future__ import annotations
 
 import csv
@@ -8,13 +8,13 @@ import json
 import numpy as np
 import pytest
 
-from hp_hr import endpoints as ep
-from hp_hr.runlog import EVAL_FIELDS, run_dir
+from protocol import endpoints as ep
+from runkeeper.runlog import EVAL_FIELDS, run_dir
 
 
 def write_run(out, task, algo, seed, steps, returns, tag="", domain="classic", budget=None, wall_s=1.0,
               early_stopped=False, finished=True, extra_args=None):
-    """A run folder as hp_hr/runlog.py writes it: config.json, evals.csv, train.csv, summary.json."""
+    """A run folder as runkeeper/runlog.py writes it: config.json, evals.csv, train.csv, summary.json."""
     d = run_dir(out, task, algo, seed, tag)
     d.mkdir(parents=True, exist_ok=True)
     budget = int(budget if budget is not None else steps[-1])

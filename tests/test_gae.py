@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from algorithms import ppo
-from hp_hr.cli import resolve
-from hp_hr.envs import real_next_obs
-from hp_hr.task import DISCRETE_ALGOS, Task
+from runkeeper.cli import resolve
+from runkeeper.envs import real_next_obs
+from predicates.task import DISCRETE_ALGOS, Task
 
 
 def t(x):

@@ -1,5 +1,5 @@
 """The grid runner on a fake algorithm command (a tiny script that writes a run folder in the format
-of hp_hr/runlog.py), the protocol and ablation expansions, and one real tiny grid through run.py."""
+of runkeeper/runlog.py), the protocol and ablation expansions, and one real tiny grid through run.py."""
 from __future__ import annotations
 
 import importlib.util
@@ -11,14 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from hp_hr import grid
-from hp_hr.cli import UsageError
-from hp_hr.seeding import PAPER_SEEDS
+from protocol import grid
+from runkeeper.cli import UsageError
+from runkeeper.seeding import PAPER_SEEDS
 
 REPO = Path(__file__).resolve().parents[1]
 
 FAKE = textwrap.dedent('''
-    """A stand-in for run.py: writes config.json, evals.csv and summary.json like hp_hr/runlog.py.
+    """A stand-in for run.py: writes config.json, evals.csv and summary.json like runkeeper/runlog.py.
     Crashes when the seed is listed in $FAKE_CRASH_SEEDS; appends its call to <out>/calls.log."""
     import argparse, json, os, sys
     from pathlib import Path
@@ -124,7 +124,7 @@ def test_killed_grid_finishes_what_is_missing_and_duplicates_nothing(fake, tmp_p
 def test_grid_process_killed_midway_then_restarted(fake, tmp_path):
     out = tmp_path / "runs"
     out.mkdir()
-    code = ("import sys; from hp_hr import grid; sys.exit(grid.main(sys.argv[1:]))")
+    code = ("import sys; from protocol import grid; sys.exit(grid.main(sys.argv[1:]))")
     args = [sys.executable, "-c", code, "--algo", "ppo,h-ppo", "--env", "T", "--seeds", "0,7,13", "--workers", "1",
             "--out", str(out), "--entry", str(fake)]
     env = {**__import__("os").environ, "FAKE_KILL_GRID_SEED": "7"}
@@ -288,13 +288,13 @@ def test_real_tiny_grid_through_run_py(tmp_path):
 
 
 # --------------------------------------------------------------------------------------------
-# The stress test's corruption (hp_hr/corrupt.py, Sec. VIII-A)
+# The stress test's corruption (protocol/corrupt.py, Sec. VIII-A)
 # --------------------------------------------------------------------------------------------
 
 def test_corrupt_predicates_inverts_a_seeded_subset():
     import numpy as np
 
-    from hp_hr.corrupt import CorruptedPredicates, corrupt_predicates, n_corrupted
+    from protocol.corrupt import CorruptedPredicates, corrupt_predicates, n_corrupted
     from hp_hr.potential import PredicateSet
 
     class Four(PredicateSet):
@@ -331,7 +331,7 @@ def test_corrupt_predicates_inverts_a_seeded_subset():
 def test_corrupted_cartpole_potential_through_the_wrapper():
     import numpy as np
 
-    from hp_hr.corrupt import corrupt_predicates
+    from protocol.corrupt import corrupt_predicates
     from predicates.registry import get_task
 
     task = get_task("CartPole-v1")

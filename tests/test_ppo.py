@@ -12,7 +12,7 @@ from algorithms import ppo
 from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
                       p_last, spy_on)
 from hp_hr.schedules import beta_schedule
-from hp_hr.runlog import run_dir
+from runkeeper.runlog import run_dir
 from predicates.registry import all_tasks, get_task
 
 TINY = ["--num-envs", "2", "--steps-per-update", "32", "--minibatch-size", "16", "--update-epochs", "2"]
@@ -249,7 +249,7 @@ def short_evaluate(self, policy):
 def test_cli_smoke_every_task(task_name, tmp_path, monkeypatch):
     """h-ppo (the superset of ppo's and pbrs-ppo's code paths) for a few updates on every task;
     ppo and pbrs-ppo themselves on one vector task and one image task."""
-    from hp_hr.runlog import Run
+    from runkeeper.runlog import Run
     monkeypatch.setattr(Run, "evaluate", short_evaluate)
     task = get_task(task_name)
     for algo in ("h-ppo", "ppo", "pbrs-ppo"):

@@ -25,9 +25,9 @@ import pytest
 import torch
 
 import run as entry
-from hp_hr.audit import AUDIT_FILE, check_record, read_audit
-from hp_hr.checkpoint import load_checkpoint
-from hp_hr.runlog import run_dir
+from runkeeper.audit import AUDIT_FILE, check_record, read_audit
+from runkeeper.checkpoint import load_checkpoint
+from runkeeper.runlog import run_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 PPO_TINY = ["--num-envs", "2", "--steps-per-update", "32", "--minibatch-size", "16", "--update-epochs", "2"]

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hp_hr import report
-from hp_hr.cli import UsageError
+from protocol import report
+from runkeeper.cli import UsageError
 
 from test_endpoints import write_run
 
@@ -40,7 +40,7 @@ def make_runs(root: Path):
             write_run(root, "CartPole-v1", "h-ppo", s, STEPS, curve(10, 420, 3 + b, s + 9), tag=f"lam{b:g}",
                       domain="classic")
         write_run(root, "CartPole-v1", "h-ppo", s, STEPS, curve(10, 430, 3, s + 5), tag="corrupt25", domain="classic")
-    # audit logs (hp_hr/audit.py format) for the H-DQN runs: Fig. 1a and 1b
+    # audit logs (runkeeper/audit.py format) for the H-DQN runs: Fig. 1a and 1b
     for s in SEEDS:
         rng = np.random.default_rng(s)
         folder = root / "Pong-RAM" / "h-dqn" / f"seed{s}"

@@ -10,7 +10,7 @@ import torch
 import run as entry
 from algorithms import rnd_ppo
 from conftest import CORRIDOR_LENGTH, corridor_args, spy_on
-from hp_hr.runlog import run_dir
+from runkeeper.runlog import run_dir
 from hp_hr.schedules import rnd_weight_schedule
 from predicates.registry import all_tasks, get_task
 
@@ -167,7 +167,7 @@ def short_evaluate(self, policy):
 
 @pytest.mark.parametrize("task_name", list(all_tasks()))
 def test_cli_smoke_every_task(task_name, tmp_path, monkeypatch):
-    from hp_hr.runlog import Run
+    from runkeeper.runlog import Run
     monkeypatch.setattr(Run, "evaluate", short_evaluate)
     if "rnd-ppo" not in get_task(task_name).algos:
         pytest.skip(f"rnd-ppo is not offered on {task_name}")

@@ -1,12 +1,13 @@
-"""The run-folder contract of hp_hr/runlog.py that the analysis relies on."""
+"""The run-folder contract of runkeeper/runlog.py that the analysis relies on."""
 import csv
 import json
 
 import numpy as np
 import pytest
 
-from hp_hr.cli import CommonArgs, resolve
-from hp_hr.runlog import EVAL_FIELDS, EarlyStopper, Run, write_json_atomic
+from runkeeper.cli import CommonArgs, resolve
+from runkeeper.files import write_json_atomic
+from runkeeper.runlog import EVAL_FIELDS, EarlyStopper, Run
 from predicates.registry import get_task
 
 
@@ -60,7 +61,7 @@ def test_atomic_json_leaves_no_partial_file(tmp_path):
 
 
 def test_a_failed_run_is_not_silently_overwritten(tmp_path):
-    from hp_hr.cli import UsageError
+    from runkeeper.cli import UsageError
     run, _ = _run(tmp_path)
     run.start()
     run.finish(10, status="failed", reason="non-finite TD loss at step 10")

@@ -127,8 +127,8 @@ def test_replay_keeps_final_observation_at_time_limit(tmp_path):
     The stored s' of a truncated transition is the real final observation (not the next episode's
     reset observation), terminated stays 0, and ongoing transitions chain s'_t == s_{t+1}."""
     import gymnasium as gym
-    from hp_hr.envs import make_vector_env, real_next_obs
-    from hp_hr.task import Task
+    from runkeeper.envs import make_vector_env, real_next_obs
+    from predicates.task import Task
     task = Task(name="Pendulum5", gym_id="Pendulum-v1", build=lambda train: gym.make("Pendulum-v1", max_episode_steps=5),
                 domain="classic", action="continuous", network="mlp", budget=20, eval_every=10,
                 eval_episodes=1, algos=("sac",))

@@ -24,8 +24,8 @@ import torch
 
 import run as run_py
 from algorithms import sac
-from hp_hr.audit import AUDIT_FILE, check_record, read_audit
-from hp_hr.checkpoint import CHECKPOINT_FILE, load_checkpoint
+from runkeeper.audit import AUDIT_FILE, check_record, read_audit
+from runkeeper.checkpoint import CHECKPOINT_FILE, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--algo", "h-sac", "--env", "Pendulum-v1", "--total-steps", "300", "--learning-starts", "60",

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from hp_hr import stats as st
+from protocol import stats as st
 
 
 def test_hedges_g_worked_example():

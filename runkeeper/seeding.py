@@ -14,7 +14,7 @@ def seed_everything(seed: int, deterministic: bool = True) -> np.random.Generato
     """Seed python, numpy and torch (CPU and CUDA), and ask torch for deterministic kernels.
 
     Envs are seeded through their first ``reset(seed=...)`` and ``action_space.seed`` by
-    ``hp_hr.envs.make_vector_env``.  Returns a numpy generator for the caller's own draws.
+    ``runkeeper.envs.make_vector_env``.  Returns a numpy generator for the caller's own draws.
     """
     random.seed(seed)
     np.random.seed(seed % 2 ** 32)

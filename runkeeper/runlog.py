@@ -25,7 +25,6 @@ import os
 import platform
 import subprocess
 import sys
-import tempfile
 import time
 from importlib import metadata
 from pathlib import Path
@@ -33,36 +32,11 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from hp_hr.task import Task
+from runkeeper.files import atomic_write, write_json_atomic
 
 EVAL_FIELDS = ("step", "return_mean", "return_std", "episodes", "beta", "wall_s")
 TRAIN_FIELDS = ("step", "episode_return", "episode_length", "sps")
 EVAL_SEED_OFFSET = 10_000
-
-
-def atomic_write(path: Path, write: Callable[[Any], Any]) -> Path:
-    """Write a file all at once or not at all: ``write(fh)`` fills a temporary binary file in the
-    same folder, which is fsynced and renamed into place; on any error the target is untouched."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """JSON (indented, sorted keys) written with ``atomic_write``."""
-    text = json.dumps(obj, indent=2, sort_keys=True, default=str)
-    atomic_write(path, lambda fh: fh.write(text.encode()))
 
 
 def versions() -> dict[str, str]:
@@ -159,13 +133,13 @@ class Run:
     losses, and ``finish(step)`` at the end.  ``should_stop`` turns True when early stopping fires.
     """
 
-    def __init__(self, args: Any, task: Task, metrics: Sequence[str] = ()):
+    def __init__(self, args: Any, task, metrics: Sequence[str] = ()):
         self.args = args
         self.task = task
         self.total = int(args.total_steps)
         self.dir = run_dir(args.out, task.name, args.algo, args.seed, getattr(args, "tag", ""))
         self.dir.mkdir(parents=True, exist_ok=True)
-        from hp_hr.checkpoint import CHECKPOINT_FILE
+        from runkeeper.checkpoint import CHECKPOINT_FILE
         fresh = getattr(args, "fresh", False)
         summary_path = self.dir / "summary.json"
         if summary_path.exists() and not fresh:
@@ -174,7 +148,7 @@ class Run:
             except (OSError, ValueError):
                 status = "unreadable"
             if status != "finished":
-                from hp_hr.cli import UsageError
+                from runkeeper.cli import UsageError
                 raise UsageError(f"--out: {self.dir} holds a run that ended with status {status!r} (see its "
                                  "summary.json; its last good checkpoint is kept); pass --fresh to start over")
             print(f"note: {self.dir} held a finished run; starting it over", file=sys.stderr)
@@ -182,7 +156,7 @@ class Run:
         # a checkpoint without summary.json is an interrupted run: continue it unless --fresh
         self.resuming = (self.dir / CHECKPOINT_FILE).exists() and not fresh
         if getattr(args, "resume", False) and not self.resuming:
-            from hp_hr.cli import UsageError
+            from runkeeper.cli import UsageError
             raise UsageError(f"--resume: {self.dir} has no checkpoint to resume from")
         if not self.resuming:
             for name in ("evals.csv", "train.csv", "summary.json", "audit.jsonl", CHECKPOINT_FILE):

@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from runkeeper.files import atomic_write
+
 CHECKPOINT_FILE = "checkpoint.pt"
 
 
@@ -32,7 +34,6 @@ class NonFiniteError(RuntimeError):
 
 
 def save_checkpoint(run_dir: Path, state: dict) -> Path:
-    from hp_hr.runlog import atomic_write
     return atomic_write(Path(run_dir) / CHECKPOINT_FILE, lambda fh: torch.save(state, fh))
 
 

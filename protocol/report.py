@@ -42,10 +42,10 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from hp_hr import endpoints as ep
-from hp_hr import stats as st
-from hp_hr.cli import UsageError
-from hp_hr.runlog import atomic_write
+from protocol import endpoints as ep
+from protocol import stats as st
+from runkeeper.cli import UsageError
+from runkeeper.files import atomic_write
 
 DOMAIN_TABLES = (("atari", "3a", "Atari-RAM"), ("grid", "3b", "Grid/Planning"), ("box2d", "3c", "Continuous"),
                  ("procgen", "3d", "Procgen"))
@@ -580,7 +580,7 @@ def make_figures(out: Path, groups, thresholds, comps: list[dict], n_boot: int) 
 
 
 def _read_audit(folder: Path) -> tuple[dict, list[dict]]:
-    """(header, records) of a run's audit.jsonl (hp_hr/audit.py); ({}, []) when there is none."""
+    """(header, records) of a run's audit.jsonl (runkeeper/audit.py); ({}, []) when there is none."""
     path = Path(folder) / "audit.jsonl"
     header, records = {}, []
     if not path.exists():

@@ -49,7 +49,7 @@ FINAL_EVALS = 5
 
 
 # --------------------------------------------------------------------------------------------
-# Reading a run folder (the contract of hp_hr/runlog.py)
+# Reading a run folder (the contract of runkeeper/runlog.py)
 # --------------------------------------------------------------------------------------------
 
 @dataclass
@@ -118,7 +118,7 @@ def load_run(folder: str | Path) -> RunRecord:
 
 
 def discover(root: str | Path) -> tuple[list[RunRecord], list[str]]:
-    """Every run folder ``<root>/<task>/<method>/seed<k>`` (the layout of hp_hr/runlog.py).
+    """Every run folder ``<root>/<task>/<method>/seed<k>`` (the layout of runkeeper/runlog.py).
 
     Returns the readable runs and one line per folder left out, saying why.
     """

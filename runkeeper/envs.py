@@ -12,10 +12,9 @@ import gymnasium as gym
 import numpy as np
 
 from hp_hr.potential import final_info_field  # noqa: F401  (re-exported for learners)
-from hp_hr.task import Task
 
 
-def make_vector_env(task: Task, num_envs: int, seed: int, train: bool = True,
+def make_vector_env(task, num_envs: int, seed: int, train: bool = True,
                     alpha: Sequence[float] | None = None, with_predicates: bool = True) -> gym.vector.VectorEnv:
     """``num_envs`` copies of the task in one process (SyncVectorEnv beats Async on 2 cores).
 

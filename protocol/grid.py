@@ -16,7 +16,7 @@ imports no algorithm: the runs reach them through run.py.
 Resuming: a run whose ``summary.json`` exists and whose ``config.json`` holds the same values for
 every flag the grid passes (algo, env, seed, tag and the pass-through flags) is skipped; a folder
 without ``summary.json`` (killed, crashed) is run again: run.py continues it from its checkpoint
-if it left one (hp_hr/checkpoint.py), otherwise from scratch; a finished run whose configuration
+if it left one (runkeeper/checkpoint.py), otherwise from scratch; a finished run whose configuration
 differs from the grid's is run again with ``--fresh``.
 Jobs that map to the same folder are run once.  A crashing run is reported with the tail of its
 stderr and the others go on; the exit status is 1 if any run failed.
@@ -46,9 +46,10 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from hp_hr.cli import UsageError
-from hp_hr.runlog import git_commit, run_dir, versions, write_json_atomic
-from hp_hr.seeding import PAPER_SEEDS
+from runkeeper.cli import UsageError
+from runkeeper.files import write_json_atomic
+from runkeeper.runlog import git_commit, run_dir, versions
+from runkeeper.seeding import PAPER_SEEDS
 
 REPO = Path(__file__).resolve().parents[1]
 RUN_PY = REPO / "run.py"
@@ -539,7 +540,7 @@ def select_config(out: Path, task: str, base: str, candidates: dict[str, tuple[s
     """Table 1's criterion: the candidate with the largest median steps-to-80% reduction over the
     held-out seeds (threshold from the base algorithm's curve on the same seeds); ties go to the
     higher median final score, then to the first candidate listed."""
-    from hp_hr import endpoints as ep
+    from protocol import endpoints as ep
     base_runs = [ep.load_run(run_dir(out, task, base, s)) for s in seeds]
     thr = ep.baseline_threshold(base_runs)
     base_med = float(np.median([ep.run_endpoints(r, thr)["steps_to_80"] for r in base_runs]))
@@ -682,7 +683,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError(f"{bad}: set by the grid for every run; use --seeds / --ablation instead")
 
     if ns.report:
-        from hp_hr import report
+        from protocol import report
         # the issue spells it --report RUNS_DIR --out DIR; --report-out says the same
         explicit_out = any(t == "--out" or t.startswith("--out=") for t in argv)
         return report.main(ns.report, ns.report_out or (ns.out if explicit_out else None))

@@ -46,7 +46,7 @@ class CommonArgs:
     drop: str = arg("", "drop these prior components (comma-separated), renormalising the rest (Sec. IV-G)")
     alpha: str = arg("", "predicate weights alpha (comma-separated, on the simplex; default uniform 1/J)")
     predicates: str = arg("", "your own predicate set instead of the task's: FILE.py:CLASS or MODULE:CLASS (Sec. VIII-B)")
-    corrupt: float = arg(0.0, "stress test (Sec. VIII-A): invert a seeded fraction of the predicates, e.g. 0.25 (hp_hr/corrupt.py)")
+    corrupt: float = arg(0.0, "stress test (Sec. VIII-A): invert a seeded fraction of the predicates, e.g. 0.25 (protocol/corrupt.py)")
     eta: float = arg(1.0, "sama: weight of the safety-violation indicator (paper gives no value)")
     kappa: float = arg(0.5, "danda: weight of the TD-error variance (paper gives no value)")
     beta_anneal: float = arg(0.35, "fraction of the budget over which beta is annealed to 0 (Sec. III-C)")
@@ -78,34 +78,10 @@ def _parse_floats(text: str, name: str) -> list[float]:
         raise UsageError(f"{name}: expected comma-separated numbers, got {text!r}") from None
 
 
-def resolve_task(args: CommonArgs, task):
-    """The task with the user's own predicate set swapped in (``--predicates``) and/or a seeded
-    fraction of its predicates corrupted (``--corrupt``, the stress test of Sec. VIII-A)."""
-    import dataclasses as dc
-    if args.predicates:
-        from hp_hr.potential import load_predicates
-        try:
-            cls = load_predicates(args.predicates)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
-        task = dc.replace(task, predicates=cls, default_alpha=None,
-                          note=(task.note + "; " if task.note else "") + f"predicates from {args.predicates}")
-    if args.corrupt:
-        if not 0.0 < args.corrupt <= 1.0:
-            raise UsageError(f"--corrupt: expected a fraction in (0, 1], got {args.corrupt}")
-        if not task.predicate_names:
-            raise UsageError(f"--corrupt: {task.name} has no predicates to corrupt")
-        from hp_hr.corrupt import corrupt_predicates
-        factory = corrupt_predicates(task.predicates, args.corrupt, args.seed)
-        task = dc.replace(task, predicates=factory, note=(task.note + "; " if task.note else "")
-                          + f"corrupted (inverted) predicates: {', '.join(factory().corrupted)}")
-    return task
-
-
 def resolve(args: CommonArgs, task) -> CommonArgs:
     """Fill task-dependent defaults and validate; raise ``UsageError`` with one clear line.
 
-    Call ``resolve_task`` first when the user may have given ``--predicates``.
+    Call ``run.resolve_task`` first when the user may have given ``--predicates`` or ``--corrupt``.
     """
     if args.algo not in task.algos:
         kind = task.action
