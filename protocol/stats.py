@@ -1,5 +1,6 @@
 """The statistical analysis of Sec. VI (and Sec. IV-F): effect sizes, bootstrap CIs, tests,
-Holm–Bonferroni, and the robust aggregates (IQM, probability of improvement).
+Holm–Bonferroni, and the robust aggregates (IQM, optimality gap, performance profiles, probability
+of improvement, IQM sample-efficiency curves).
 
 Everything a well-kept library offers is taken from ``scipy.stats``: the bootstrap
 (``bootstrap``, percentile method, 10,000 resamples), Welch's t-test (``ttest_ind`` with
@@ -7,9 +8,10 @@ Everything a well-kept library offers is taken from ``scipy.stats``: the bootstr
 stability (``permutation_test``), the trimmed mean behind the IQM (``trim_mean``) and the
 Mann–Whitney U statistic behind the probability of improvement (``mannwhitneyu``).  Written here:
 Hedges' g (a formula), Holm's step-down adjustment (scipy's ``false_discovery_control`` does
-Benjamini–Hochberg/Yekutieli, not Holm), the bootstrap *stratified by task* of the IQM (scipy's
-bootstrap has no strata), and the percentile bootstrap of Hedges' g, which drops the resamples
-where both samples came out constant (g undefined) -- scipy's would return NaN for the interval.
+Benjamini–Hochberg/Yekutieli, not Holm), the percentile bootstrap of Hedges' g, which drops the
+resamples where both samples came out constant (g undefined) -- scipy's would return NaN for the
+interval -- and the bootstrap *stratified by task* behind every aggregate CI (scipy's bootstrap has
+no strata; rliable's is not installable with the pinned stack, see below).
 
 Sign conventions: ``hedges_g(base, h)`` is positive when the H-variant's mean is larger.  Whether
 larger is better depends on the endpoint (fewer steps to 80% is better); the report's percentage
@@ -219,8 +221,147 @@ def stars(p_adj: float) -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# Robust aggregates (Agarwal et al. 2021): IQM with stratified bootstrap, probability of improvement
+# Robust aggregates (Agarwal et al. 2021, the method of rliable): a bootstrap stratified by task
 # --------------------------------------------------------------------------------------------
+#
+# rliable (1.2.0) is not a dependency: with the pinned numpy 1.26.4 it resolves to arch 7.2 with
+# pandas 3, which does not import (arch's deprecate_kwarg), and unconstrained it moves numpy to 2.x.
+# What it computes is written here on numpy/scipy and checked against it on fixed data in
+# tests/test_stats_rliable.py.  The resampling is rliable's StratifiedBootstrap: in each of the
+# ``n_resamples`` replications every task's runs are drawn with replacement from that task's runs
+# alone (the tasks themselves are kept), so the interval carries the seed uncertainty of every task
+# and a task with many seeds cannot crowd out another.  With several score sets (e.g. an algorithm X
+# and an algorithm Y for the probability of improvement) each set is resampled on its own
+# (rliable's StratifiedIndependentBootstrap).  The draws are those of rliable, in its order, from
+# ``numpy.random.RandomState(seed)`` instead of numpy's global generator: a set whose tasks all have
+# n runs takes one ``choice(n, (n, tasks, ...))`` per replication, a ragged set (tasks with different
+# numbers of runs, which rliable cannot take) one ``choice(n_m, (n_m, ...))`` per task.  The interval
+# is the percentile one (``np.percentile`` of the replications at 2.5 and 97.5), as rliable/arch.
+
+
+def _task_arrays(scores) -> list[np.ndarray]:
+    """A score set as a list of per-task arrays, runs first: a mapping task -> runs, a sequence of
+    per-task run arrays, or a 2-D+ array (runs x tasks x ...) as rliable takes it.  Non-finite runs
+    and tasks without runs are left out."""
+    if isinstance(scores, np.ndarray):
+        if scores.ndim < 2:
+            raise ValueError("a score matrix must be runs x tasks (x ...)")
+        tasks = [scores[:, m] for m in range(scores.shape[1])]
+    else:
+        tasks = list(scores.values()) if isinstance(scores, Mapping) else list(scores)
+    out = []
+    for t in tasks:
+        a = np.asarray(t, dtype=np.float64)
+        if a.ndim == 1:
+            a = a[np.isfinite(a)]
+        else:
+            a = a[np.all(np.isfinite(a.reshape(len(a), -1)), axis=1)]
+        if len(a):
+            out.append(a)
+    return out
+
+
+def _draw(rs: np.random.RandomState, tasks: list[np.ndarray], reps: int) -> list[np.ndarray]:
+    """``reps`` stratified resamples of one score set: per task an array (reps, n_m, ...)."""
+    shapes = {t.shape for t in tasks}
+    if len(shapes) == 1:                                  # rectangular: rliable's one draw per replication
+        stacked = np.stack(tasks, axis=1)                 # (n, M, ...)
+        n = stacked.shape[0]
+        idx = np.stack([rs.choice(n, stacked.shape, replace=True) for _ in range(reps)])
+        res = np.take_along_axis(stacked[None], idx, axis=1)
+        return [res[:, :, m] for m in range(len(tasks))]
+    idx = [[] for _ in tasks]
+    for _ in range(reps):
+        for m, t in enumerate(tasks):
+            idx[m].append(rs.choice(len(t), t.shape, replace=True))
+    return [np.take_along_axis(t[None], np.stack(i), axis=1) for t, i in zip(tasks, idx)]
+
+
+def stratified_bootstrap(sets: Sequence, statistic: Callable, n_resamples: int = N_BOOT,
+                         confidence: float = CONFIDENCE, seed: int = 0, chunk: int = 1000
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Point estimate and percentile CI of ``statistic`` under the stratified bootstrap above.
+
+    ``sets``: one or more score sets (see ``_task_arrays``).  ``statistic(*resampled)`` receives, for
+    each set, a list of per-task arrays with a leading replication axis, shape (B, n_runs, ...), and
+    returns an array (B,) or (B, K).  Returns (point, low, high), each of shape (K,) (K = 1 for a
+    scalar statistic); NaNs where a set is empty.
+    """
+    data = [_task_arrays(s) for s in sets]
+    if any(not d for d in data):
+        nan = np.full(1, np.nan)
+        return nan, nan.copy(), nan.copy()
+    point = np.atleast_1d(np.asarray(statistic(*[[t[None] for t in d] for d in data]), dtype=np.float64)
+                          ).reshape(-1)
+    rs = np.random.RandomState(seed)
+    results = []
+    done = 0
+    while done < n_resamples:
+        b = min(chunk, n_resamples - done)
+        # replication by replication, set after set (rliable's order): one chunk of replications at a time
+        if len(data) == 1:
+            draws = [_draw(rs, data[0], b)]
+        else:
+            per_rep = [[_draw(rs, d, 1) for d in data] for _ in range(b)]
+            draws = [[np.concatenate([per_rep[r][k][m] for r in range(b)]) for m in range(len(d))]
+                     for k, d in enumerate(data)]
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            results.append(np.asarray(statistic(*draws), dtype=np.float64).reshape(b, -1))
+        done += b
+    res = np.concatenate(results)
+    a = (1 - confidence) / 2
+    lo, hi = np.percentile(res, [100 * a, 100 * (1 - a)], axis=0)
+    return point, lo, hi
+
+
+def _pooled(tasks: list[np.ndarray]) -> np.ndarray:
+    """All runs of all tasks side by side: (B, sum of n_runs, ...)."""
+    return np.concatenate(tasks, axis=1)
+
+
+def agg_iqm(tasks):
+    """IQM over every run of every task (rliable's aggregate_iqm): the 25% trimmed mean."""
+    return stats.trim_mean(_pooled(tasks), 0.25, axis=1)
+
+
+def agg_optimality_gap(tasks, gamma: float = 1.0):
+    """gamma - mean(min(score, gamma)) over every run (rliable's aggregate_optimality_gap)."""
+    return gamma - np.mean(np.minimum(_pooled(tasks), gamma), axis=1)
+
+
+def agg_mean(tasks):
+    """Mean over tasks of each task's mean over runs (rliable's aggregate_mean)."""
+    return np.mean(np.stack([t.mean(axis=1) for t in tasks], axis=-1), axis=-1)
+
+
+def agg_median(tasks):
+    """Median over tasks of each task's mean over runs (rliable's aggregate_median)."""
+    return np.median(np.stack([t.mean(axis=1) for t in tasks], axis=-1), axis=-1)
+
+
+def score_distribution(tasks, taus):
+    """Share of all runs (every task) whose score is above each tau: rliable's performance profile
+    (``create_performance_profile`` with ``use_score_distribution=True``)."""
+    x = _pooled(tasks)
+    return (x[..., None] > np.asarray(taus, dtype=np.float64)).mean(axis=1)
+
+
+def agg_probability_of_improvement(tasks_x, tasks_y):
+    """P(X > Y) + half of P(X = Y) for a random run of X and one of Y on the same task, averaged over
+    tasks (rliable's probability_of_improvement; ties count half, as in Mann-Whitney's U)."""
+    per_task = []
+    for x, y in zip(tasks_x, tasks_y):
+        gt = (x[:, :, None] > y[:, None, :]).mean(axis=(1, 2))
+        eq = (x[:, :, None] == y[:, None, :]).mean(axis=(1, 2))
+        per_task.append(gt + 0.5 * eq)
+    return np.mean(np.stack(per_task, axis=-1), axis=-1)
+
+
+def _one(res) -> tuple[float, float, float]:
+    point, lo, hi = res
+    return float(point[0]), float(lo[0]), float(hi[0])
+
 
 def iqm(x) -> float:
     """Interquartile mean: the mean of the middle 50% (``scipy.stats.trim_mean`` at 25%)."""
@@ -228,23 +369,41 @@ def iqm(x) -> float:
     return float(stats.trim_mean(x, 0.25)) if len(x) else float("nan")
 
 
-def stratified_bootstrap_iqm(scores_by_task: Mapping[str, Sequence[float]], seed: int = 0,
-                             n_resamples: int = N_BOOT) -> tuple[float, float, float]:
-    """IQM over all runs of all tasks, with a CI from resampling runs *within* each task.
+def stratified_bootstrap_iqm(scores_by_task, seed: int = 0, n_resamples: int = N_BOOT) -> tuple[float, float, float]:
+    """IQM over all runs of all tasks, with its stratified-bootstrap 95% CI: (iqm, low, high)."""
+    return _one(stratified_bootstrap([scores_by_task], agg_iqm, n_resamples, seed=seed))
 
-    Returns (iqm, low, high).  Each resample keeps every task's number of runs, so that a task with
-    many seeds cannot crowd out another.
-    """
-    groups = [_arr(v) for v in scores_by_task.values()]
-    groups = [g for g in groups if len(g)]
-    if not groups:
-        return float("nan"), float("nan"), float("nan")
-    point = iqm(np.concatenate(groups))
-    rng = np.random.default_rng(seed)
-    resampled = np.concatenate([g[rng.integers(0, len(g), (n_resamples, len(g)))] for g in groups], axis=1)
-    boot = stats.trim_mean(resampled, 0.25, axis=1)
-    a = (1 - CONFIDENCE) / 2
-    return point, float(np.quantile(boot, a)), float(np.quantile(boot, 1 - a))
+
+def optimality_gap_ci(scores_by_task, gamma: float = 1.0, seed: int = 0,
+                      n_resamples: int = N_BOOT) -> tuple[float, float, float]:
+    """Optimality gap (scores normalised so that 1 is the target) with its stratified-bootstrap CI."""
+    return _one(stratified_bootstrap([scores_by_task], lambda t: agg_optimality_gap(t, gamma), n_resamples,
+                                     seed=seed))
+
+
+def performance_profile(scores_by_task, taus, seed: int = 0, n_resamples: int = N_BOOT
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Score distribution at each tau with pointwise stratified-bootstrap CIs: (profile, low, high)."""
+    return stratified_bootstrap([scores_by_task], lambda t: score_distribution(t, taus), n_resamples, seed=seed)
+
+
+def iqm_curve(curves_by_task, seed: int = 0, n_resamples: int = N_BOOT) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """IQM across runs at each point of a common step grid (per task an array runs x points), with
+    pointwise stratified-bootstrap CIs: rliable's sample-efficiency curve."""
+    return stratified_bootstrap([curves_by_task], agg_iqm, n_resamples, seed=seed)
+
+
+def probability_of_improvement_ci(x_by_task, y_by_task, seed: int = 0,
+                                  n_resamples: int = N_BOOT) -> tuple[float, float, float]:
+    """Average probability that Y improves on X (tasks matched by position or key), with the
+    independent stratified-bootstrap CI (X and Y resampled on their own, within each task)."""
+    if isinstance(x_by_task, Mapping) and isinstance(y_by_task, Mapping):
+        keys = [k for k in x_by_task if k in y_by_task]
+        x_by_task, y_by_task = [x_by_task[k] for k in keys], [y_by_task[k] for k in keys]
+    xs, ys = _task_arrays(x_by_task), _task_arrays(y_by_task)
+    if len(xs) != len(ys):
+        raise ValueError("probability_of_improvement_ci: X and Y need runs on the same tasks")
+    return _one(stratified_bootstrap([ys, xs], agg_probability_of_improvement, n_resamples, seed=seed))
 
 
 def probability_of_improvement(x, y, higher_is_better: bool = True) -> float:
