@@ -63,9 +63,10 @@ class RunRecord:
     tag: str
     seed: int
     steps: np.ndarray      # evaluation steps (agent steps), increasing
-    returns: np.ndarray    # mean native return of each evaluation
+    returns: np.ndarray    # mean native return of each evaluation (finite)
     summary: dict
     config: dict = field(default_factory=dict)
+    dropped: list = field(default_factory=list)   # evals.csv rows left out, one line each saying why
 
     @property
     def budget(self) -> int:
@@ -77,50 +78,99 @@ class RunRecord:
 
     @property
     def domain(self) -> str:
-        return str(self.config.get("task", {}).get("domain", "other"))
+        task = self.config.get("task", {})
+        return str(task.get("domain", "other") if isinstance(task, dict) else "other")
+
+    @property
+    def early_stopped(self) -> bool:
+        return bool(self.summary.get("early_stopped", False))
+
+    @property
+    def label(self) -> str:
+        return f"{self.task}/{self.method}/seed{self.seed}"
 
 
 class RunFolderError(ValueError):
-    """A run folder that cannot be read (no summary.json, empty evals.csv, ...)."""
+    """A run folder that cannot be used (no summary.json, a failed run, empty evals.csv, ...)."""
 
 
-def read_evals(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(steps, return_mean) from an evals.csv, sorted by step; duplicated steps keep the last row."""
+def read_evals(path: Path, problems: list | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, return_mean) from an evals.csv, sorted by step; duplicated steps keep the last row.
+
+    Rows that cannot be read (a killed writer's half-written last line) and rows whose step or
+    return_mean is not a finite number (a diverged evaluation: NaN, inf) are left out; when
+    ``problems`` is a list, one line per such row is appended to it.  A NaN left in would make the
+    baseline's plateau NaN (every run "never crossed") or a crossing step NaN.
+    """
     rows: dict[int, float] = {}
     with open(path, newline="") as fh:
-        for row in csv.DictReader(fh):
+        for line, row in enumerate(csv.DictReader(fh), start=2):
             try:
-                rows[int(float(row["step"]))] = float(row["return_mean"])
+                step, value = float(row["step"]), float(row["return_mean"])
             except (KeyError, TypeError, ValueError):
-                continue        # a half-written last line of a killed run
+                if problems is not None:
+                    problems.append(f"evals.csv line {line} unreadable ({','.join(str(v) for v in row.values())!r})")
+                continue
+            if not (math.isfinite(step) and math.isfinite(value)):
+                if problems is not None:
+                    problems.append(f"evals.csv line {line}: step {row['step']}, return_mean {row['return_mean']} "
+                                    "is not a finite number")
+                continue
+            rows[int(step)] = value
     steps = np.array(sorted(rows), dtype=np.float64)
     return steps, np.array([rows[int(s)] for s in steps], dtype=np.float64)
 
 
+def _read_json(path: Path, what: str) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise RunFolderError(f"{path.parent}: {what} is not valid JSON ({exc}); rewrite or remove the folder") from None
+    if not isinstance(data, dict):
+        raise RunFolderError(f"{path.parent}: {what} holds a JSON {type(data).__name__}, expected an object "
+                             "(runkeeper/runlog.py writes one); rewrite or remove the folder")
+    return data
+
+
 def load_run(folder: str | Path) -> RunRecord:
-    """Read ``<out>/<task>/<algo>[+<tag>]/seed<k>/``; raise ``RunFolderError`` if it did not finish."""
+    """Read ``<out>/<task>/<algo>[+<tag>]/seed<k>/``; raise ``RunFolderError`` unless it finished.
+
+    A run counts only if its summary.json is an object with ``"status": "finished"`` (a run that
+    ended with ``"failed"`` -- e.g. a non-finite loss -- is not used) and its evals.csv holds at
+    least one finite evaluation; the rows left out of evals.csv are listed in ``RunRecord.dropped``.
+    """
     folder = Path(folder)
     summary_path = folder / "summary.json"
     if not summary_path.exists():
         raise RunFolderError(f"{folder}: no summary.json (the run did not finish, or crashed)")
-    summary = json.loads(summary_path.read_text())
-    config = json.loads((folder / "config.json").read_text()) if (folder / "config.json").exists() else {}
+    summary = _read_json(summary_path, "summary.json")
+    status = summary.get("status")
+    if status != "finished":
+        why = f": {summary['reason']}" if summary.get("reason") else ""
+        raise RunFolderError(f"{folder}: summary.json says status {status!r}, not 'finished'{why}")
+    config = _read_json(folder / "config.json", "config.json") if (folder / "config.json").exists() else {}
     if not (folder / "evals.csv").exists():
         raise RunFolderError(f"{folder}: no evals.csv")
-    steps, returns = read_evals(folder / "evals.csv")
+    dropped: list[str] = []
+    steps, returns = read_evals(folder / "evals.csv", dropped)
     if len(steps) == 0:
-        raise RunFolderError(f"{folder}: evals.csv has no evaluation rows")
+        raise RunFolderError(f"{folder}: evals.csv has no finite evaluation rows"
+                             + (f" ({len(dropped)} left out)" if dropped else ""))
     method = folder.parent.name
     algo, _, tag = method.partition("+")
-    task = str(summary.get("task") or config.get("task", {}).get("name") or folder.parent.parent.name)
-    seed = int(summary.get("seed", folder.name.removeprefix("seed")))
-    return RunRecord(folder, task, method, algo, tag, seed, steps, returns, summary, config)
+    task_cfg = config.get("task", {}) if isinstance(config.get("task", {}), dict) else {}
+    task = str(summary.get("task") or task_cfg.get("name") or folder.parent.parent.name)
+    try:
+        seed = int(summary.get("seed", folder.name.removeprefix("seed")))
+    except (TypeError, ValueError):
+        raise RunFolderError(f"{folder}: no integer seed in summary.json or the folder name") from None
+    return RunRecord(folder, task, method, algo, tag, seed, steps, returns, summary, config, dropped)
 
 
 def discover(root: str | Path) -> tuple[list[RunRecord], list[str]]:
     """Every run folder ``<root>/<task>/<method>/seed<k>`` (the layout of runkeeper/runlog.py).
 
-    Returns the readable runs and one line per folder left out, saying why.
+    Returns the readable, finished runs and one line per folder left out, saying why.
     """
     root = Path(root)
     runs, skipped = [], []
@@ -130,9 +180,46 @@ def discover(root: str | Path) -> tuple[list[RunRecord], list[str]]:
     for folder in folders:
         try:
             runs.append(load_run(folder))
-        except (RunFolderError, json.JSONDecodeError, OSError) as exc:
+        except (RunFolderError, OSError) as exc:
             skipped.append(str(exc))
     return runs, skipped
+
+
+def screen_lengths(runs: Sequence[RunRecord]) -> tuple[list[RunRecord], list[str], list[str]]:
+    """Runs that end where the other seeds of their (task, method) end; (kept, left_out, flagged).
+
+    Within each (task, method), the reference is the median last evaluation step of its seeds and
+    the tolerance half of the median evaluation interval.  A run that ends earlier or later than
+    that without saying ``early_stopped`` (a truncated evals.csv, a different --total-steps, rows
+    left out at the end) is left out: its "final score" would be read at another point of training.
+    An early-stopped run (Sec. V-C) is kept and flagged: it keeps its crossing, its final score is
+    that of its last five evaluations, and the seed-mean curves carry its last value forward.
+    """
+    groups: dict[tuple[str, str], list[RunRecord]] = {}
+    for r in runs:
+        groups.setdefault((r.task, r.method), []).append(r)
+    kept, left, flagged = [], [], []
+    for key in sorted(groups):
+        rs = sorted(groups[key], key=lambda r: r.seed)
+        if len(rs) < 2:
+            kept += rs
+            continue
+        ends = np.array([r.steps[-1] for r in rs])
+        ref = float(np.median(ends))
+        gaps = np.concatenate([np.diff(r.steps) for r in rs if len(r.steps) > 1] or [np.zeros(0)])
+        tol = 0.5 * float(np.median(gaps)) if len(gaps) else 0.0
+        for r, end in zip(rs, ends):
+            if abs(end - ref) <= tol:
+                kept.append(r)
+            elif end < ref and r.early_stopped:
+                kept.append(r)
+                flagged.append(f"{r.label}: early-stopped at step {int(end)} (the other seeds reach {int(ref)}); "
+                               "its last value is carried forward in the seed-mean curves")
+            else:
+                extra = f", after {len(r.dropped)} evals.csv row(s) were left out" if r.dropped else ""
+                left.append(f"{r.label}: its evaluations end at step {int(end)}{extra}, the other seeds' at "
+                            f"{int(ref)}, and summary.json does not say early_stopped; left out")
+    return kept, left, flagged
 
 
 # --------------------------------------------------------------------------------------------
@@ -230,6 +317,6 @@ def run_endpoints(run: RunRecord, thr: Threshold | None) -> dict:
             "seed": run.seed, "steps_to_80": steps80, "crossed": crossed,
             "threshold": thr.value if thr else float("nan"), "final_score": final_score(run.returns),
             "budget": run.budget, "budget_used": run.budget_used,
-            "early_stopped": bool(run.summary.get("early_stopped", False)),
+            "early_stopped": run.early_stopped,
             "evaluations": len(run.steps), "wall_s": float(run.summary.get("wall_s", float("nan"))),
             "status": run.summary.get("status", ""), "path": str(run.path)}

@@ -278,14 +278,17 @@ def _draw(rs: np.random.RandomState, tasks: list[np.ndarray], reps: int) -> list
 
 
 def stratified_bootstrap(sets: Sequence, statistic: Callable, n_resamples: int = N_BOOT,
-                         confidence: float = CONFIDENCE, seed: int = 0, chunk: int = 1000
+                         confidence: float = CONFIDENCE, seed: int = 0, chunk: int = 1000, order: str = "rliable"
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Point estimate and percentile CI of ``statistic`` under the stratified bootstrap above.
 
     ``sets``: one or more score sets (see ``_task_arrays``).  ``statistic(*resampled)`` receives, for
     each set, a list of per-task arrays with a leading replication axis, shape (B, n_runs, ...), and
     returns an array (B,) or (B, K).  Returns (point, low, high), each of shape (K,) (K = 1 for a
-    scalar statistic); NaNs where a set is empty.
+    scalar statistic); NaNs where a set is empty.  ``order="rliable"`` draws replication by
+    replication, set after set, as rliable does; ``order="sets"`` draws a chunk of replications of
+    one set after the other (the same resampling, other random numbers, far fewer calls when there
+    are many sets).
     """
     data = [_task_arrays(s) for s in sets]
     if any(not d for d in data):
@@ -299,8 +302,8 @@ def stratified_bootstrap(sets: Sequence, statistic: Callable, n_resamples: int =
     while done < n_resamples:
         b = min(chunk, n_resamples - done)
         # replication by replication, set after set (rliable's order): one chunk of replications at a time
-        if len(data) == 1:
-            draws = [_draw(rs, data[0], b)]
+        if len(data) == 1 or order == "sets":
+            draws = [_draw(rs, d, b) for d in data]
         else:
             per_rep = [[_draw(rs, d, 1) for d in data] for _ in range(b)]
             draws = [[np.concatenate([per_rep[r][k][m] for r in range(b)]) for m in range(len(d))]
@@ -311,7 +314,8 @@ def stratified_bootstrap(sets: Sequence, statistic: Callable, n_resamples: int =
         done += b
     res = np.concatenate(results)
     a = (1 - confidence) / 2
-    lo, hi = np.percentile(res, [100 * a, 100 * (1 - a)], axis=0)
+    with np.errstate(invalid="ignore"):
+        lo, hi = np.percentile(res, [100 * a, 100 * (1 - a)], axis=0)
     return point, lo, hi
 
 

@@ -88,21 +88,26 @@ def test_tables_have_the_papers_columns(built):
         assert (out / f"{name}.md").read_text().count("|") > 10
     comp = read_csv(out / "comparisons.csv")
     assert list(comp[0]) == report.DETAIL_COLS
-    assert {c["family"] for c in comp} == {"primary", "pbrs-ppo", "rnd-ppo", "ablation", "stress"}
+    # Pong-RAM has two pairs: DQN is its primary pair (Sec. VI), PPO goes to the family of the other pairs
+    assert {c["family"] for c in comp} == {"primary", "other pairs", "pbrs-ppo", "rnd-ppo", "ablation", "stress"}
 
 
 def test_numbers_make_sense(built):
     _, res = built
-    prim = [c for c in res["comparisons"] if c["family"] == "primary"]
+    prim = [c for c in res["comparisons"] if c["kind"] == "pair"]
     assert len(prim) == 3
+    # one primary pair per task (Sec. VI: DQN on Atari); Holm over 2 tasks x 3 endpoints
+    assert sorted((c["task"], c["base"]) for c in prim if c["primary"]) == [("CartPole-v1", "ppo"), ("Pong-RAM", "dqn")]
+    assert res["families"]["primary"]["m"] == 6 and res["families"]["other pairs"]["m"] == 3
     for c in prim:
         # the H-variants were generated to learn twice as fast: fewer steps, a positive reduction
         assert c["d_steps_pct"] > 20 and c["d_steps_lo"] <= c["d_steps_pct"] <= c["d_steps_hi"]
         assert c["g_steps"] < 0                             # g is H minus base: fewer steps
         assert 0 <= c["adj_p_steps"] <= 1 and c["adj_p_steps"] >= c["p_welch_steps"]
         assert c["n_paired"] == 5
-    # Holm over 3 pairs x 3 endpoints in the primary family: adjusted >= raw, monotone in raw order
-    ps = sorted((c[k], c[a]) for c in prim for k, a in (("p_welch_steps", "adj_p_steps"), ("p_welch_final", "adj_p_final")))
+    # Holm within the primary family: adjusted >= raw, monotone in raw order
+    ps = sorted((c[k], c[a]) for c in prim if c["primary"]
+                for k, a in (("p_welch_steps", "adj_p_steps"), ("p_welch_final", "adj_p_final")))
     assert all(a1 <= a2 + 1e-12 for (_, a1), (_, a2) in zip(ps, ps[1:]))
     per_run = read_csv(Path(res["out"]) / "per_run.csv")
     assert len(per_run) == 5 * 6 + 5 * 2 + 5 * 9
