@@ -19,7 +19,13 @@ With s0 = 0 this is 80% of the plateau; for negative returns (Pong starts near -
 improved (plateau <= s0) the threshold is at or below s0 and every run "crosses" at its first
 evaluation: ``Threshold.degenerate`` is True and the report says so.
 
-Readings where the paper is silent (README, "Deviations and readings"):
+Readings where the paper is silent (README, "Deviations and readings": Sec. V-D, threshold and
+plateau; README, "Deviations and readings": Sec. V-D, runs the report uses):
+
+* Which runs count: ``load_run`` takes a run only when its summary.json is an object with
+  ``"status": "finished"``; evaluation rows whose step or return is not finite are dropped (and
+  named in ``RunRecord.dropped``); ``screen_lengths`` leaves out a run whose evaluations end
+  elsewhere than its method's other seeds unless it early-stopped.
 
 * Early-stopped runs: the curve simply ends at ``budget_used``.  For the seed-mean curve (plateau,
   learning-curve figures) the last value is carried forward to the budget, i.e. the policy is taken

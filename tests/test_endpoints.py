@@ -112,3 +112,30 @@ def test_half_written_evals_row_is_ignored(tmp_path):
         fh.write("20,")                                                   # a killed writer's last line
     steps, rets = ep.read_evals(d / "evals.csv")
     np.testing.assert_array_equal(steps, [0, 10])
+
+
+def test_non_finite_rows_failed_and_short_runs(tmp_path):
+    d = write_run(tmp_path, "T", "ppo", 0, [0, 10, 20, 30], [0.0, 1.0, 2.0, 3.0])
+    text = (d / "evals.csv").read_text().replace("\n10,1.0,", "\n10,nan,").replace("\n30,3.0,", "\n30,inf,")
+    (d / "evals.csv").write_text(text)
+    problems = []
+    steps, rets = ep.read_evals(d / "evals.csv", problems)
+    np.testing.assert_array_equal(steps, [0, 20])
+    np.testing.assert_array_equal(rets, [0.0, 2.0])
+    assert len(problems) == 2 and all("not a finite number" in p for p in problems)
+    assert len(ep.load_run(d).dropped) == 2
+    f = write_run(tmp_path, "T", "ppo", 7, [0, 10], [0.0, 1.0])
+    (f / "summary.json").write_text(json.dumps({"status": "failed", "reason": "diverged"}))
+    with pytest.raises(ep.RunFolderError, match="status 'failed'.*diverged"):
+        ep.load_run(f)
+    (f / "summary.json").write_text("[]")
+    with pytest.raises(ep.RunFolderError, match="JSON list, expected an object"):
+        ep.load_run(f)
+    runs = [ep.load_run(write_run(tmp_path, "U", "ppo", s, np.arange(0, 110, 10), np.arange(11.0))) for s in (0, 7, 13)]
+    runs.append(ep.load_run(write_run(tmp_path, "U", "ppo", 21, np.arange(0, 60, 10), np.arange(6.0))))
+    runs.append(ep.load_run(write_run(tmp_path, "U", "ppo", 42, np.arange(0, 70, 10), np.arange(7.0),
+                                      early_stopped=True, budget=100)))
+    kept, left, flagged = ep.screen_lengths(runs)
+    assert sorted(r.seed for r in kept) == [0, 7, 13, 42]
+    assert len(left) == 1 and "U/ppo/seed21" in left[0] and "end at step 50" in left[0]
+    assert len(flagged) == 1 and "seed42" in flagged[0]
