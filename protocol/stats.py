@@ -235,7 +235,8 @@ def stars(p_adj: float) -> str:
 # (rliable's StratifiedIndependentBootstrap).  The draws are those of rliable, in its order, from
 # ``numpy.random.RandomState(seed)`` instead of numpy's global generator: a set whose tasks all have
 # n runs takes one ``choice(n, (n, tasks, ...))`` per replication, a ragged set (tasks with different
-# numbers of runs, which rliable cannot take) one ``choice(n_m, (n_m, ...))`` per task.  The interval
+# numbers of runs, which rliable cannot take) one ``choice(n_m, (n_m, ...))`` per task and
+# replication.  The interval
 # is the percentile one (``np.percentile`` of the replications at 2.5 and 97.5), as rliable/arch.
 
 
@@ -261,20 +262,22 @@ def _task_arrays(scores) -> list[np.ndarray]:
     return out
 
 
-def _draw(rs: np.random.RandomState, tasks: list[np.ndarray], reps: int) -> list[np.ndarray]:
-    """``reps`` stratified resamples of one score set: per task an array (reps, n_m, ...)."""
-    shapes = {t.shape for t in tasks}
-    if len(shapes) == 1:                                  # rectangular: rliable's one draw per replication
-        stacked = np.stack(tasks, axis=1)                 # (n, M, ...)
-        n = stacked.shape[0]
-        idx = np.stack([rs.choice(n, stacked.shape, replace=True) for _ in range(reps)])
-        res = np.take_along_axis(stacked[None], idx, axis=1)
-        return [res[:, :, m] for m in range(len(tasks))]
-    idx = [[] for _ in tasks]
-    for _ in range(reps):
-        for m, t in enumerate(tasks):
-            idx[m].append(rs.choice(len(t), t.shape, replace=True))
-    return [np.take_along_axis(t[None], np.stack(i), axis=1) for t, i in zip(tasks, idx)]
+def _indices(rs: np.random.RandomState, tasks: list[np.ndarray], reps: int) -> list[np.ndarray]:
+    """Resampling indices of one score set for ``reps`` replications: per task (reps, n_m, ...).
+
+    ``randint(0, n, size)`` is what ``RandomState.choice(n, size, replace=True)`` draws (rliable's
+    call), without choice's overhead; one call for many replications gives the numbers of as many
+    calls in a row.
+    """
+    if len({t.shape for t in tasks}) == 1:               # rectangular: rliable's (n, tasks, ...) per replication
+        n = len(tasks[0])
+        idx = rs.randint(0, n, size=(reps, n, len(tasks)) + tasks[0].shape[1:])
+        return [idx[:, :, m] for m in range(len(tasks))]
+    return [rs.randint(0, len(t), size=(reps,) + t.shape) for t in tasks]
+
+
+def _resample(tasks: list[np.ndarray], idx: list[np.ndarray]) -> list[np.ndarray]:
+    return [np.take_along_axis(t[None], i, axis=1) for t, i in zip(tasks, idx)]
 
 
 def stratified_bootstrap(sets: Sequence, statistic: Callable, n_resamples: int = N_BOOT,
@@ -303,11 +306,12 @@ def stratified_bootstrap(sets: Sequence, statistic: Callable, n_resamples: int =
         b = min(chunk, n_resamples - done)
         # replication by replication, set after set (rliable's order): one chunk of replications at a time
         if len(data) == 1 or order == "sets":
-            draws = [_draw(rs, d, b) for d in data]
+            idx = [_indices(rs, d, b) for d in data]
         else:
-            per_rep = [[_draw(rs, d, 1) for d in data] for _ in range(b)]
-            draws = [[np.concatenate([per_rep[r][k][m] for r in range(b)]) for m in range(len(d))]
-                     for k, d in enumerate(data)]
+            per_rep = [[_indices(rs, d, 1) for d in data] for _ in range(b)]
+            idx = [[np.concatenate([per_rep[r][k][m] for r in range(b)]) for m in range(len(d))]
+                   for k, d in enumerate(data)]
+        draws = [_resample(d, i) for d, i in zip(data, idx)]
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             results.append(np.asarray(statistic(*draws), dtype=np.float64).reshape(b, -1))
