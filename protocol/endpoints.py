@@ -194,8 +194,8 @@ def discover(root: str | Path) -> tuple[list[RunRecord], list[str]]:
 def screen_lengths(runs: Sequence[RunRecord]) -> tuple[list[RunRecord], list[str], list[str]]:
     """Runs that end where the other seeds of their (task, method) end; (kept, left_out, flagged).
 
-    Within each (task, method), the reference is the median last evaluation step of its seeds and
-    the tolerance half of the median evaluation interval.  A run that ends earlier or later than
+    Within each (task, method), the reference is the median last evaluation step of its seeds that
+    were not early-stopped and the tolerance half of the median evaluation interval.  A run that ends earlier or later than
     that without saying ``early_stopped`` (a truncated evals.csv, a different --total-steps, rows
     left out at the end) is left out: its "final score" would be read at another point of training.
     An early-stopped run (Sec. V-C) is kept and flagged: it keeps its crossing, its final score is
@@ -211,7 +211,13 @@ def screen_lengths(runs: Sequence[RunRecord]) -> tuple[list[RunRecord], list[str
             kept += rs
             continue
         ends = np.array([r.steps[-1] for r in rs])
-        ref = float(np.median(ends))
+        full = [e for r, e in zip(rs, ends) if not r.early_stopped]
+        if not full:                                  # every seed early-stopped: nothing to hold them to
+            kept += rs
+            flagged.append(f"{key[0]}/{key[1]}: every seed early-stopped (at steps {sorted(int(e) for e in ends)}); "
+                           "their last values are carried forward in the seed-mean curves")
+            continue
+        ref = float(np.median(full))
         gaps = np.concatenate([np.diff(r.steps) for r in rs if len(r.steps) > 1] or [np.zeros(0)])
         tol = 0.5 * float(np.median(gaps)) if len(gaps) else 0.0
         for r, end in zip(rs, ends):

@@ -548,7 +548,8 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
         what = "is a file, not a folder" if runs_dir.exists() else "no such folder"
         raise UsageError(f"--report: {what} {str(runs_dir)!r}; give the --out folder of a grid")
     out = Path(out_dir) if out_dir else runs_dir / "report"
-    _check_out(out)
+    if out.exists() and not out.is_dir():
+        _check_out(out)
     runs, left_out = ep.discover(runs_dir)
     runs, short, notes = ep.screen_lengths(runs)
     left_out += short
@@ -558,6 +559,7 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
         raise UsageError(f"--report: no finished run (a <task>/<algo>/seed<k>/summary.json with status 'finished') "
                          f"under {str(runs_dir)!r}"
                          + (f"; {len(left_out)} folder(s) left out, e.g. {left_out[0]}" if left_out else ""))
+    _check_out(out)
     groups: dict[tuple[str, str], list[ep.RunRecord]] = defaultdict(list)
     for r in runs:
         groups[(r.task, r.method)].append(r)

@@ -139,3 +139,9 @@ def test_non_finite_rows_failed_and_short_runs(tmp_path):
     assert sorted(r.seed for r in kept) == [0, 7, 13, 42]
     assert len(left) == 1 and "U/ppo/seed21" in left[0] and "end at step 50" in left[0]
     assert len(flagged) == 1 and "seed42" in flagged[0]
+    # most seeds early-stopped, at different steps: the full-length ones are the reference, not the median
+    many = [ep.load_run(write_run(tmp_path, "V", "ppo", s, np.arange(0, e + 1, 10), np.arange(e // 10 + 1.0),
+                                  early_stopped=e < 100, budget=100)) for s, e in ((0, 50), (7, 60), (13, 70), (21, 100),
+                                                                                   (42, 100))]
+    kept, left, flagged = ep.screen_lengths(many)
+    assert len(kept) == 5 and not left and len(flagged) == 3
