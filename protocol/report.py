@@ -648,7 +648,7 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
     pair_fams = [n for n in ("primary", "other pairs", "all pairs") if n in fam_info]
     md_parts = ["# Report\n", f"Runs folder: `{runs_dir}`; {len(runs)} runs used ({len(left_out)} left out, listed "
                 f"at the end), {len(groups)} (task, method) groups; bootstrap resamples: {n_boot}.\n",
-                "Readings (README, \"Deviations and readings\"): the threshold of a task is s0 + 80% of the gain "
+                "Readings (README, 'Deviations and readings', rows Sec. V-D and Sec. VI): the threshold of a task is s0 + 80% of the gain "
                 "(plateau - s0) of its baseline's seed-mean curve, s0 its first evaluation and the plateau the mean "
                 "of its trailing moving average (window 10% of the evaluations) over the last 10% of the "
                 "evaluations; steps to 80% is each run's first crossing, interpolated, or the full budget.\n",
