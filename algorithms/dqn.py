@@ -45,34 +45,18 @@ Readings of the places where Alg. 1 is loose (README, "Deviations and readings")
 * epsilon: 1.0 -> 0.05 over 1e6 agent steps; tau: 1.0 -> 0.5 over the whole budget (the paper gives
   the end points only).
 
-Replay memory (the paper's 5e5 transitions): observations are stored once, in their own dtype
-(uint8 for Atari RAM and images), in one array per env stream; the successor of row i is row i+1
-of the same stream, so no next-observation array is kept.  Where an episode ended the successor row
-holds the next episode's first observation: a terminated transition never reads it (1 - done = 0),
-and a truncated one reads its real final observation from a small side table that only holds the
-truncated transitions still in the buffer.  On Pong-RAM that is about 70 MB for 5e5 transitions
-(bench/dqn_replay_memory.py prints the measured peak).
+Replay memory D (the paper's 5e5 transitions): ``runkeeper.replay.ReplayBuffer``, shared with SAC;
+observations are stored once, in their own dtype, and a truncated transition keeps its real final
+observation (about 70 MB for 5e5 Pong-RAM transitions).
 
-Not in Alg. 1, but needed for runs of hours (docs/dqn.md, "Reliability"):
-
-* a checkpoint every ``--checkpoint-every`` agent steps and on SIGTERM/SIGINT, taken at the top of
-  the loop (after that step's evaluation): networks, Adam, the replay's filled part, the hook's
-  normaliser and memory, every random generator, the pickled envs with the current observation,
-  the log state and the audit trail's length.  The same command continues the run bit for bit
-  where the envs can be restored (classic control, MiniGrid, Sokoban); ALE, Box2D and procgen envs
-  cannot (runkeeper/checkpoint.py), so they start new episodes on resume and the run goes on;
-* the non-finite guard: the loss and the gradient norm of every update, the parameters at every
-  evaluation and checkpoint; a failure stops the run with summary.json status "failed";
-* the audit trail of Sec. III-D (``audit.jsonl``): sampled decisions of sub-env 0 (the exploratory
-  branch's softmax(Q/tau) against softmax(Q/tau + beta_t HP)) and shaped rewards, no random draws.
+Run-keeping (``runkeeper.Keeper``: the run folder, evaluation, a checkpoint every
+``--checkpoint-every`` agent steps and on SIGTERM/SIGINT taken at the top of the loop, exact
+resumption where the envs can be saved, the non-finite guard, the audit trail of Sec. III-D that
+says which branch of l.5-6 chose) appears in the loop as one-line calls marked "not in Alg. 1".
 """
 from __future__ import annotations
 
-import math
-import signal
-import sys
-from dataclasses import asdict, dataclass
-from typing import NamedTuple
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -80,18 +64,16 @@ import torch.nn as nn
 import torch.nn.functional as F
 from gymnasium import spaces
 
-from runkeeper.audit import AuditLog
-from runkeeper.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_output_dir, check_parameters,
-                              env_state, load_checkpoint, rng_state, save_checkpoint, set_env_state,
-                              set_rng_state)
-from runkeeper.cli import CommonArgs, UsageError, arg
-from runkeeper.envs import action_names, make_vector_env, real_next_obs
 from hp_hr.hooks import PriorHook
-from runkeeper.networks import encoder, layer_init
-from hp_hr.potential import PredicateWrapper, final_info_field, next_potential, shaped_reward, vector_phi
+from hp_hr.potential import final_info_field, next_potential, shaped_reward, vector_phi
 from hp_hr.prior import kl_biased_vs_base
-from runkeeper.runlog import Run
 from hp_hr.schedules import beta_schedule, epsilon_schedule, tau_schedule
+from runkeeper.checkpoint import NonFiniteError
+from runkeeper.cli import CommonArgs, UsageError, arg
+from runkeeper.envs import make_vector_env, real_next_obs
+from runkeeper.keeper import Keeper
+from runkeeper.networks import encoder, layer_init
+from runkeeper.replay import ReplayBuffer
 from runkeeper.seeding import seed_everything
 
 
@@ -136,97 +118,6 @@ class QNetwork(nn.Module):
 
 
 # =============================================================================================
-# Replay memory D: compact, with terminated flags and real final observations at time limits
-# =============================================================================================
-
-class Batch(NamedTuple):
-    obs: np.ndarray          # s                                [B, *obs]
-    actions: np.ndarray      # a                                [B]
-    rewards: np.ndarray      # r' (shaped)                      [B]
-    next_obs: np.ndarray     # real s' (final obs at truncation) [B, *obs]
-    terminated: np.ndarray   # 1 where s' is absorbing          [B]
-    extras: dict             # raw reward, Phi(s), Phi(s'), violation (only when the HP hook is on)
-
-
-class ReplayBuffer:
-    """Ring buffer of ``rows`` x ``num_envs`` transitions (see the module docstring for the layout).
-
-    ``extras`` names per-transition float fields kept only for the HP hook's memory updates.
-    """
-
-    FIELDS = ("obs", "actions", "rewards", "terminated", "truncated")
-
-    def __init__(self, capacity: int, num_envs: int, obs_space: spaces.Box, extras: tuple[str, ...] = ()):
-        self.rows = max(2, math.ceil(capacity / num_envs))
-        self.n = num_envs
-        self.obs = np.zeros((self.rows, num_envs) + obs_space.shape, dtype=obs_space.dtype)
-        self.actions = np.zeros((self.rows, num_envs), dtype=np.int32)
-        self.rewards = np.zeros((self.rows, num_envs), dtype=np.float32)
-        self.terminated = np.zeros((self.rows, num_envs), dtype=bool)
-        self.truncated = np.zeros((self.rows, num_envs), dtype=bool)
-        self.extras = {k: np.zeros((self.rows, num_envs), dtype=np.float32) for k in extras}
-        self.final_obs: dict[tuple[int, int], np.ndarray] = {}   # (row, env) -> real s' at truncation
-        self.pos = 0
-        self.full = False
-
-    def __len__(self) -> int:
-        return (self.rows if self.full else self.pos) * self.n
-
-    @property
-    def nbytes(self) -> int:
-        arrays = [self.obs, self.actions, self.rewards, self.terminated, self.truncated, *self.extras.values()]
-        return int(sum(a.nbytes for a in arrays) + sum(o.nbytes for o in self.final_obs.values()))
-
-    def add(self, obs, actions, rewards, terminated, truncated, real_next, **extras) -> None:
-        p = self.pos
-        for e in range(self.n):                                  # forget overwritten final observations
-            self.final_obs.pop((p, e), None)
-        self.obs[p] = obs
-        self.actions[p] = actions
-        self.rewards[p] = rewards
-        self.terminated[p] = terminated
-        self.truncated[p] = truncated
-        for k, v in extras.items():
-            self.extras[k][p] = v
-        for e in np.nonzero(np.asarray(truncated) & ~np.asarray(terminated))[0]:
-            self.final_obs[(p, int(e))] = np.array(real_next[e], copy=True)
-        self.pos = (p + 1) % self.rows
-        self.full = self.full or self.pos == 0
-
-    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
-        """Uniform over stored transitions whose successor is known: all but the newest row, whose
-        s' (row pos) is not written yet."""
-        filled = self.rows if self.full else self.pos
-        start = self.pos if self.full else 0                     # the oldest row
-        rows = (start + rng.integers(0, filled - 1, size=batch_size)) % self.rows
-        envs = rng.integers(0, self.n, size=batch_size)
-        next_obs = self.obs[(rows + 1) % self.rows, envs].copy()
-        trunc = self.truncated[rows, envs] & ~self.terminated[rows, envs]
-        for i in np.nonzero(trunc)[0]:                           # rare: time limits only
-            next_obs[i] = self.final_obs[(int(rows[i]), int(envs[i]))]
-        return Batch(obs=self.obs[rows, envs], actions=self.actions[rows, envs],
-                     rewards=self.rewards[rows, envs], next_obs=next_obs,
-                     terminated=self.terminated[rows, envs].astype(np.float32),
-                     extras={k: v[rows, envs] for k, v in self.extras.items()})
-
-    def state_dict(self) -> dict:
-        """For a checkpoint: the filled rows only (a young run's checkpoint stays small)."""
-        k = self.rows if self.full else self.pos
-        return {"rows": self.rows, "n": self.n, "pos": self.pos, "full": self.full,
-                "fields": {f: getattr(self, f)[:k] for f in self.FIELDS},
-                "extras": {f: v[:k] for f, v in self.extras.items()}, "final_obs": dict(self.final_obs)}
-
-    def load_state_dict(self, d: dict) -> None:
-        if (d["rows"], d["n"], set(d["extras"])) != (self.rows, self.n, set(self.extras)):
-            raise ValueError("the checkpoint's replay buffer has another shape; were --buffer-size or --num-envs changed?")
-        for f, v in d["fields"].items():
-            getattr(self, f)[:len(v)] = v
-        for f, v in d["extras"].items():
-            self.extras[f][:len(v)] = v
-        self.final_obs, self.pos, self.full = dict(d["final_obs"]), d["pos"], d["full"]
-
-
-# =============================================================================================
 # Alg. 1 l.5-6 (selection) and l.10 (target) as functions, so that tests can check them directly
 # =============================================================================================
 
@@ -266,11 +157,9 @@ def td_target(rewards: torch.Tensor, terminated: torch.Tensor, next_q: torch.Ten
     return rewards + gamma * (1.0 - terminated) * next_q.max(dim=1).values
 
 
-# =============================================================================================
-# Plumbing: input checks
-# =============================================================================================
 
 def validate(args: Args, task) -> None:
+    """Bad arguments -> UsageError (run.py prints one line and exits 2)."""
     if task.action != "discrete":
         raise UsageError(f"--algo {args.algo}: needs discrete actions, but {task.name} has continuous ones; use sac/h-sac")
     for name in ("buffer_size", "batch_size", "target_update", "train_freq", "num_envs", "log_every"):
@@ -286,45 +175,15 @@ def validate(args: Args, task) -> None:
         raise UsageError(f"--tau-start/--tau-end: the Boltzmann temperature must be > 0, got {args.tau_start}, {args.tau_end}")
     if not 0 <= args.gamma <= 1:
         raise UsageError(f"--gamma: expected a discount in [0, 1], got {args.gamma}")
-    # fail now, not hours later, when --out cannot hold this configuration's checkpoints
-    env = task.make_env(train=True, alpha=args.alpha_v)
-    try:
-        needed = disk_bytes_needed(args, env.observation_space, int(env.action_space.n), task.network)
-    finally:
-        env.close()
-    try:
-        check_output_dir(args.out, needed)
-    except OSError as exc:
-        raise UsageError(str(exc)) from None
-
-
-def disk_bytes_needed(args: Args, obs_space: spaces.Box, n_actions: int, kind: str) -> int:
-    """An upper estimate of what this run writes: two checkpoints at a time (the atomic replacement
-    keeps the old one until the new one is complete), each holding the filled replay, Q, Qbar and
-    Adam's two moments, and the hashed memory; plus the logs and the audit trail."""
-    per_transition = int(np.prod(obs_space.shape)) * np.dtype(obs_space.dtype).itemsize + 4 + 4 + 1 + 1
-    per_transition += 4 * 4 if args.beta0 > 0 else 0                # extras kept for the HP memory
-    replay = per_transition * min(args.buffer_size + args.num_envs, args.total_steps + args.num_envs)
-    n_params = sum(p.numel() for p in QNetwork(obs_space, n_actions, kind).parameters())
-    memory = 6 * 2 ** 18 * 8 if args.beta0 > 0 else 0               # HashedMemory's table (hp_hr/memory.py)
-    checkpoint = replay + 4 * 4 * n_params + memory
-    logs = 8 * 2 ** 20 + 2 * 400 * args.audit_records
-    return (2 * checkpoint if args.checkpoint_every > 0 else 0) + logs
 
 
 # =============================================================================================
 # Training
 # =============================================================================================
 
-# Arguments that may differ between an interrupted run and its continuation
-RESUME_MAY_CHANGE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "out", "audit_records")
-CHECKPOINT_FORMAT = 1
-
-
 def train(args: Args, task, inspect: dict | None = None) -> dict:
     """Train one run (or continue an interrupted one); returns the run's summary (with ``run_dir``).
     ``inspect``, when given (tests), receives the replay buffer, the network and the hook at the end."""
-    # ---- not in Alg. 1: seeding, envs, run folder ------------------------------------------
     rng = seed_everything(args.seed)                             # action-selection draws
     rng_replay = np.random.default_rng(args.seed + 1)            # replay sampling draws
     device = torch.device(args.device)
@@ -342,10 +201,9 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
                                  betas=(args.adam_beta1, args.adam_beta2), weight_decay=args.weight_decay,
                                  fused=True)             # fused: the update in one kernel (the same rule)
     use_hp = args.beta0 > 0
-    hook = None
-    if use_hp:
-        hook = PriorHook(args, envs.single_observation_space, envs.single_action_space)   # HP on the CPU, beside Q's numpy copy
-    rb = ReplayBuffer(args.buffer_size, N, envs.single_observation_space,
+    # HP on the CPU, beside Q's numpy copy; not constructed with beta0 = 0 (docs/design.md §1)
+    hook = PriorHook(args, envs.single_observation_space, envs.single_action_space) if use_hp else None
+    rb = ReplayBuffer(args.buffer_size, N, envs.single_observation_space, envs.single_action_space,
                       extras=("reward", "phi_s", "phi_next", "violation") if use_hp else ())
 
     def to_t(x: np.ndarray) -> torch.Tensor:
@@ -355,92 +213,29 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
         with torch.no_grad():
             return q_net(to_t(o)).argmax(dim=1).cpu().numpy()
 
-    run = Run(args, task, metrics=("td_loss", "q_mean", "epsilon", "tau", "beta", "kl_prior", "audit_err"))
-
-    # ---- not in Alg. 1: the audit trail of Sec. III-D (decisions of sub-env 0, shaped rewards) ----
-    first = envs.envs[0]
-    audit = AuditLog(run.dir, args.total_steps, hook.prior if use_hp else None, action_names(first), task.predicate_names,
-                     first.alpha if isinstance(first, PredicateWrapper) else (), args.gamma, args.lam,
-                     max_records=args.audit_records, enabled=args.audit and (use_hp or args.lam != 0),
-                     resume=run.resuming)
-    global_step, loss_v, q_mean = 0, float("nan"), float("nan")
-    next_log = args.log_every
-    next_ckpt = args.checkpoint_every
-
-    def checkpoint() -> None:                                    # everything the loop needs to go on exactly
-        save_checkpoint(run.dir, {
-            "format": CHECKPOINT_FORMAT, "args": asdict(args), "step": global_step,
-            "q_net": q_net.state_dict(), "target": target.state_dict(), "optimizer": optimizer.state_dict(),
-            "hook": hook.state_dict() if use_hp else None, "replay": rb.state_dict(),
-            "rng": rng_state(), "rng_act": rng.bit_generator.state, "rng_replay": rng_replay.bit_generator.state,
-            "envs": env_state(envs), "obs": obs, "info": info, "phi_s": phi_s,
-            "loop": {"loss_v": loss_v, "q_mean": q_mean, "next_log": next_log, "next_ckpt": next_ckpt},
-            "run": run.state_dict(), "audit": audit.state_dict()})
-
-    run.start()
-    if not run.resuming:
-        # Alg. 1 l.3: s <- env.reset()  (vector env: later resets happen inside step, SAME_STEP mode)
-        obs, info = envs.reset(seed=args.seed)
-        phi_s = vector_phi(info, N)                              # Phi(s) of the current observation
-    else:
-        # not in Alg. 1: continue an interrupted run from its checkpoint (run.py, same command)
-        try:
-            ck = load_checkpoint(run.dir, str(device))
-        except Exception as exc:  # noqa: BLE001 -- a truncated or foreign file
-            raise UsageError(f"--resume: {run.dir}/checkpoint.pt cannot be read ({exc}); "
-                             "use --fresh to start over") from None
-        if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
-            raise UsageError(f"--resume: {run.dir}/checkpoint.pt was written by another version of "
-                             f"algorithms/dqn.py; use --fresh to start over")
-        changed = [k for k, v in asdict(args).items() if k not in RESUME_MAY_CHANGE and ck["args"].get(k) != v]
-        if changed:
-            raise UsageError(f"--resume: {run.dir} was started with other settings ("
-                             + ", ".join(f"--{k.replace('_', '-')} {ck['args'].get(k)}" for k in changed)
-                             + "); repeat them, or use --fresh to start over")
-        q_net.load_state_dict(ck["q_net"])
-        target.load_state_dict(ck["target"])
-        optimizer.load_state_dict(ck["optimizer"])
-        if use_hp:
-            hook.load_state_dict(ck["hook"])
-        rb.load_state_dict(ck["replay"])
-        set_rng_state(ck["rng"])
-        rng.bit_generator.state, rng_replay.bit_generator.state = ck["rng_act"], ck["rng_replay"]
-        global_step = ck["step"]
-        loss_v, q_mean, next_log, next_ckpt = (ck["loop"][k] for k in ("loss_v", "q_mean", "next_log", "next_ckpt"))
-        audit.load_state_dict(ck["audit"])
-        if set_env_state(envs, ck["envs"]):
-            obs, info, phi_s = ck["obs"], ck["info"], ck["phi_s"]
-            run.load_state_dict(ck["run"], global_step)
-        else:                                                    # ALE, Box2D, procgen: not restorable
-            print(f"note: the envs of {task.name} cannot be restored; they start new episodes at step "
-                  f"{global_step} (the continuation is not bit-identical)", file=sys.stderr)
-            obs, info = envs.reset(seed=args.seed + global_step)
-            phi_s = vector_phi(info, N)
-            run.load_state_dict({**ck["run"], "ep_ret": None, "ep_len": None}, global_step)  # drop cut episodes
-
-    stop = SignalFlag()                                          # SIGTERM/SIGINT: checkpoint, then exit
-    failure = ""
+    # not in Alg. 1: run folder, evaluation, checkpoints, the non-finite guard, the audit trail
+    keeper = Keeper(args, task, envs, {"q_net": q_net, "target": target, "optimizer": optimizer, "hook": hook,
+                                       "replay": rb},
+                    metrics=("td_loss", "q_mean", "epsilon", "tau", "beta", "kl_prior", "audit_err"),
+                    rngs={"act": rng, "replay": rng_replay}, hook=hook)
+    global_step, loss_v, q_mean, next_log = 0, float("nan"), float("nan"), args.log_every
+    keeper.run.start()
     try:
+        if keeper.resuming:                                      # not in Alg. 1: continue from checkpoint.pt
+            state = keeper.resume()
+            obs, info, phi_s, global_step, loss_v, q_mean, next_log = (
+                state[k] for k in ("obs", "info", "phi_s", "step", "loss_v", "q_mean", "next_log"))
+        else:
+            # Alg. 1 l.3: s <- env.reset()  (vector env: later resets happen inside step, SAME_STEP mode)
+            obs, info = envs.reset(seed=args.seed)
+            phi_s = vector_phi(info, N)                          # Phi(s) of the current observation
         # Alg. 1 l.2/l.4: episodes run inside the vector env; the loop counts agent steps
-        while global_step < args.total_steps and not run.should_stop:
-            # ---- not in Alg. 1: evaluation, then the checkpoint (so every log row up to this step precedes it)
-            if run.eval_due(global_step):
-                check_parameters(q_net, global_step, "Q-network parameter")
-            run.maybe_evaluate(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps,
-                                                                         args.beta_anneal))
-            if stop.requested or (args.checkpoint_every and global_step >= next_ckpt):
-                check_parameters(q_net, global_step, "Q-network parameter")
-                if args.checkpoint_every:
-                    next_ckpt = (global_step // args.checkpoint_every + 1) * args.checkpoint_every
-                    checkpoint()
-                if stop.requested:
-                    audit.close()
-                    envs.close()
-                    saved = ("checkpoint saved; run the same command again to resume" if args.checkpoint_every
-                             else "no checkpoint (--checkpoint-every 0): the same command starts over")
-                    print(f"run.py: {signal.Signals(stop.signum).name} at step {global_step}: {saved} "
-                          f"({run.dir})", file=sys.stderr)
-                    raise SystemExit(128 + stop.signum)
+        while global_step < args.total_steps and not keeper.should_stop:
+            # not in Alg. 1: evaluation, then a checkpoint when due (every log row up to this step precedes it)
+            keeper.maybe_evaluate(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps,
+                                                                            args.beta_anneal))
+            keeper.maybe_save(global_step, obs=obs, info=info, phi_s=phi_s, loss_v=loss_v, q_mean=q_mean,
+                              next_log=next_log)
             # beta_t of the decision that takes the run to agent step global_step + N (0 at the budget's end)
             beta_t = beta_schedule(args.beta0, global_step + N, args.total_steps, args.beta_anneal)
             eps = epsilon_schedule(global_step, args.start_e, args.end_e, args.epsilon_steps)
@@ -454,31 +249,25 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
                                         numpy=True)
             # Alg. 1 l.5-6: heuristic-biased selection (exploratory Boltzmann branch / greedy branch)
             actions, explored = select_actions(q, hp, beta_t, eps, tau, rng)
-            if audit.decision_due(global_step):                  # not in Alg. 1: audit the branch that chose
-                state_id = int(hook.memory.codes(obs[:1])[0])
+            if keeper.audit.decision_due(global_step):           # not in Alg. 1: audit the branch that chose
                 if explored[0]:                                  # l.5: pi = softmax(Q/tau) against pi'
-                    audit.decision(global_step, state_id, int(actions[0]), torch.from_numpy(
-                        exploration_logits(q, None, 0.0, tau)[0]), torch.from_numpy(h_hat[0]), beta_t, branch="explore")
+                    keeper.audit.decision(global_step, obs, actions, exploration_logits(q, None, 0.0, tau), h_hat,
+                                          beta_t, branch="explore")
                 else:                                            # l.6: the margin over the runner-up
-                    audit.greedy_decision(global_step, state_id, int(actions[0]), q[0], h_hat[0], beta_t)
-            audit_reward = audit.reward_due(global_step)
-            psi_s0 = np.array(info["psi"][0]) if audit_reward else None
+                    keeper.audit.greedy(global_step, obs, actions, q, h_hat, beta_t)
+            psi_s = info.get("psi")                              # (audit) the predicates of s
 
             # Alg. 1 l.7: s', r, done <- env.step(a)
             next_obs, reward, terminated, truncated, info = envs.step(actions)
             global_step += N
-            check_finite("reward from the env", reward, global_step)                 # not in Alg. 1: guard
-            if np.issubdtype(next_obs.dtype, np.floating):
-                check_finite("observation from the env", next_obs, global_step)
-            run.track(reward, terminated, truncated, global_step)
+            keeper.check(global_step, reward_from_the_env=reward, observation_from_the_env=next_obs)   # the guard
+            keeper.track(reward, terminated, truncated, global_step)
             done = np.logical_or(terminated, truncated)
 
             # Alg. 1 l.8: potential-based shaping; Phi(s') = 0 at termination, real final obs at truncation
             phi_next = next_potential(info, terminated, truncated)
             r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
-            if audit_reward:                                     # not in Alg. 1: audit, per-predicate increments
-                audit.reward(global_step - N, float(reward[0]), float(r_shaped[0]), psi_s0,
-                             final_info_field(info, "psi", done)[0], bool(terminated[0]), task.predicate_names)
+            keeper.audit.reward(global_step - N, reward, r_shaped, psi_s, info, terminated, truncated)   # Sec. III-D
 
             # Alg. 1 l.9: store (s, a, r', s', terminated) in D; s <- s'
             extras = {}
@@ -500,11 +289,10 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
                     q_sa = q_net(to_t(b.obs)).gather(1, to_t(b.actions).long()[:, None]).squeeze(1)
                     # Alg. 1 l.11: gradient step (Huber loss and grad-norm clip 10, Sec. IV-D)
                     loss = F.smooth_l1_loss(q_sa, y)
-                    check_finite("TD loss", loss, global_step)                     # not in Alg. 1: guard
                     optimizer.zero_grad()
                     loss.backward()
                     grad_norm = nn.utils.clip_grad_norm_(q_net.parameters(), args.max_grad_norm)
-                    check_finite("gradient norm", grad_norm, global_step)          # not in Alg. 1: guard
+                    keeper.check(global_step, TD_loss=loss, gradient_norm=grad_norm)   # not in Alg. 1: the guard
                     optimizer.step()
                     loss_v, q_mean = float(loss.detach()), float(q_sa.detach().mean())
                     if use_hp:
@@ -518,7 +306,7 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
             if global_step // args.target_update > (global_step - N) // args.target_update:
                 target.load_state_dict(q_net.state_dict())
 
-            # ---- not in Alg. 1: training metrics, with the audit of Sec. III-D at this acting step ----
+            # not in Alg. 1: training metrics, with the audit identity of Sec. III-D at this acting step
             if global_step >= next_log:
                 next_log += args.log_every
                 kl = audit_err = 0.0
@@ -529,26 +317,16 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
                     dec = hook.prior.decompose(base, torch.from_numpy(h_hat), beta_t)
                     log_odds = torch.log_softmax(biased, -1) - torch.log_softmax(base, -1)
                     audit_err = float((dec.contrib.sum(-1) - dec.log_z[:, None] - log_odds).abs().max())
-                run.log(global_step, td_loss=loss_v, q_mean=q_mean, epsilon=eps, tau=tau, beta=beta_t,
-                        kl_prior=kl, audit_err=audit_err)
-        check_parameters(q_net, global_step, "Q-network parameter")
-    except NonFiniteError as exc:                                # not in Alg. 1: the non-finite guard
-        failure = str(exc)
+                keeper.log(global_step, td_loss=loss_v, q_mean=q_mean, epsilon=eps, tau=tau, beta=beta_t,
+                           kl_prior=kl, audit_err=audit_err)
+        summary = keeper.finish(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps,
+                                                                          args.beta_anneal),
+                                replay_mb=round(rb.nbytes / 2 ** 20, 1))
+    except NonFiniteError as exc:                                # not in Alg. 1: stop, mark the run failed
+        summary = keeper.fail(exc, global_step, replay_mb=round(rb.nbytes / 2 ** 20, 1))
     finally:
-        stop.restore()
-
-    # ---- not in Alg. 1: a last evaluation of the final policy, then the summary ----------------
-    if failure:
-        print(f"run.py: error: {failure}; the run stopped and {run.dir} is marked failed "
-              f"(its last good checkpoint is kept)", file=sys.stderr)
-    else:
-        run.final_evaluate(global_step, greedy_policy,
-                           beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal))
-    envs.close()
-    audit.close()
-    summary = run.finish(global_step, status="failed" if failure else "finished", reason=failure,
-                         replay_mb=round(rb.nbytes / 2 ** 20, 1))
-    summary["run_dir"] = str(run.dir)
+        keeper.close()
+        envs.close()
     if inspect is not None:
         inspect.update(replay=rb, q_net=q_net, hook=hook)
     return summary

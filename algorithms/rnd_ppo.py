@@ -15,10 +15,13 @@ The exploration baseline of Sec. IV-B/IV-D.  It has no HP and no HR (beta0 = lam
         advantages        A = A_E + c_t * A_I,  c_t = 0.25 annealed to 0 over the last 25% of the budget
         PPO epochs on A; value loss on both heads; predictor loss E[(f_hat(x) - f(x))^2] in the same step
 
-Readings (README, deviations): one network with two value heads (as Burda et al.); the extrinsic
-discount is the paper's 0.99 and so is the intrinsic one; the predictor trains on every sample of each
-minibatch; observation statistics start from the first rollout (no random warm-up rollout).
-The network, GAE and the PPO losses are ``algorithms/ppo.py``'s.
+Readings (README, "Deviations and readings": RND-PPO): one network with two value heads (as Burda
+et al.); the extrinsic discount is the paper's 0.99 and so is the intrinsic one; the predictor trains
+on every sample of each minibatch; observation statistics start from the first rollout (no random
+warm-up rollout).  The PPO pieces (GAE, the clipped losses, the hyperparameters of Sec. IV-D) are
+those of ``algorithms/ppo.py``, repeated here so that this file reads on its own.
+
+Run-keeping (``runkeeper.Keeper``) appears in the loop as one-line calls marked "not in RND-PPO".
 """
 from __future__ import annotations
 
@@ -28,29 +31,56 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from algorithms import ppo
-from algorithms.ppo import (ActorCritic, Keeper, check_room, env_action, gae, greedy_policy, obs_tensor, policy_loss,
-                            value_loss)
-from runkeeper.checkpoint import NonFiniteError
-from runkeeper.cli import arg
-from runkeeper.envs import make_vector_env, real_next_obs
-from runkeeper.networks import layer_init
 from hp_hr.prior import RunningNorm
-from runkeeper.runlog import Run
 from hp_hr.schedules import rnd_weight_schedule
+from runkeeper.checkpoint import NonFiniteError
+from runkeeper.cli import CommonArgs, UsageError, arg
+from runkeeper.envs import env_action, make_vector_env, obs_tensor, real_next_obs
+from runkeeper.keeper import Keeper
+from runkeeper.networks import ActorCritic, layer_init
 from runkeeper.seeding import seed_everything
 
 
 @dataclass
-class Args(ppo.Args):
+class Args(CommonArgs):
+    num_envs: int = arg(16, "parallel envs (Sec. IV-D, as PPO)")
+    steps_per_update: int = arg(2048, "transitions per update over all envs (T = this / num_envs = 128)")
+    update_epochs: int = arg(4, "PPO epochs per update")
+    minibatch_size: int = arg(64, "minibatch size")
+    learning_rate: float = arg(3e-4, "Adam learning rate, annealed linearly to 0")
+    anneal_lr: bool = arg(True, "anneal the learning rate linearly to 0 over the updates")
+    adam_eps: float = arg(1e-5, "Adam epsilon")
+    gamma: float = arg(0.99, "discount factor of the extrinsic return")
+    gae_lambda: float = arg(0.95, "GAE lambda")
+    clip_coef: float = arg(0.2, "PPO clip range of the ratio (and of the value change)")
+    clip_vloss: bool = arg(True, "clip the value losses around the old values")
+    norm_adv: bool = arg(True, "normalise the advantages within each minibatch")
+    ent_coef: float = arg(0.01, "entropy bonus coefficient")
+    vf_coef: float = arg(0.5, "value-loss coefficient (both heads)")
+    max_grad_norm: float = arg(0.5, "global gradient-norm clip")
     int_coef: float = arg(0.25, "intrinsic-reward weight c (annealed to 0 over the last 25%% of the budget)")
     int_anneal: float = arg(0.25, "fraction of the budget over which the intrinsic weight goes to 0")
     int_gamma: float = arg(0.99, "discount of the intrinsic return")
-    rnd_embed: int = arg(128, "RND embedding size")
+    rnd_embed: int = arg(128, "RND embedding size (Sec. IV-D)")
     obs_clip: float = arg(5.0, "clip of the normalised RND input")
 
 
-validate = ppo.validate
+METRICS = ("policy_loss", "value_loss", "value_loss_int", "rnd_loss", "entropy", "approx_kl", "clip_frac",
+           "explained_variance", "intrinsic_reward", "int_weight", "learning_rate")
+
+
+def validate(args: Args, task) -> None:
+    """Bad arguments -> UsageError (run.py prints one line and exits 2)."""
+    if args.num_envs < 1:
+        raise UsageError(f"--num-envs: must be >= 1, got {args.num_envs}")
+    if args.steps_per_update % args.num_envs or args.steps_per_update < args.num_envs:
+        raise UsageError(f"--steps-per-update: must be a positive multiple of --num-envs ({args.num_envs}),"
+                         f" got {args.steps_per_update}")
+    if args.total_steps < args.steps_per_update:
+        raise UsageError(f"--total-steps: {args.total_steps} is less than one update of --steps-per-update"
+                         f" {args.steps_per_update} transitions; raise it or lower --steps-per-update")
+    if args.minibatch_size < 1 or args.update_epochs < 1:
+        raise UsageError("--minibatch-size/--update-epochs: must be >= 1")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -85,9 +115,49 @@ class RND(nn.Module):
         return ((self.predictor(x) - self.target(x)) ** 2).mean(-1)
 
 
-METRICS = ("policy_loss", "value_loss", "value_loss_int", "rnd_loss", "entropy", "approx_kl", "clip_frac",
-           "explained_variance", "intrinsic_reward", "int_weight", "learning_rate")
+# ---------------------------------------------------------------------------------------------
+# PPO's pieces (as in algorithms/ppo.py)
+# ---------------------------------------------------------------------------------------------
 
+def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: float):
+    """GAE over a ``[T, N]`` rollout -> (advantages, returns); ``next_values[t]`` is V of the real
+    s_{t+1}; a terminated step drops the bootstrap, a done step (terminated or truncated) stops the trace."""
+    not_term = 1.0 - terminated.float()
+    not_done = 1.0 - torch.logical_or(terminated.bool(), truncated.bool()).float()
+    deltas = rewards + gamma * next_values * not_term - values
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    for t in reversed(range(rewards.shape[0])):
+        last = deltas[t] + gamma * lam * not_done[t] * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+def policy_loss(new_logp, old_logp, adv, clip: float, norm_adv: bool = True):
+    """The clipped surrogate; also the approximate KL(old || new) and the clipped fraction."""
+    if norm_adv and adv.numel() > 1:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    log_ratio = new_logp - old_logp
+    ratio = log_ratio.exp()
+    loss = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1.0 - clip, 1.0 + clip)).mean()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1.0) - log_ratio).mean()
+        clip_frac = ((ratio - 1.0).abs() > clip).float().mean()
+    return loss, {"approx_kl": float(approx_kl), "clip_frac": float(clip_frac)}
+
+
+def value_loss(new_v, old_v, returns, clip: float, clipped: bool = True):
+    """E[(V - G)^2], or with clipping E[max((V - G)^2, (V_old + clip(V - V_old) - G)^2)]."""
+    unclipped = (new_v - returns) ** 2
+    if not clipped:
+        return unclipped.mean()
+    v_clip = old_v + torch.clamp(new_v - old_v, -clip, clip)
+    return torch.max(unclipped, (v_clip - returns) ** 2).mean()
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------
 
 def train(args: Args, task) -> dict:
     seed_everything(args.seed)
@@ -113,29 +183,27 @@ def train(args: Args, task) -> dict:
     b_val, b_nextv = (torch.zeros((T, n, 2), device=device) for _ in range(2))
     b_term, b_trunc = (torch.zeros((T, n), dtype=torch.bool, device=device) for _ in range(2))
 
-    # the run folder, checkpoints and the non-finite guard (ppo.py); no prior and no shaping: no audit
-    check_room(args, agent, rnd)
-    run = Run(args, task, metrics=METRICS)
-    keeper = Keeper(args, run, envs, {"agent": agent, "optimizer": optimizer, "rnd": rnd,
-                                      "rnd_obs_norm": rnd.obs_norm, "int_return_norm": ret_norm})
-    policy = greedy_policy(agent, act_space, device)
-    run.start()
+    # not in RND-PPO: run folder, evaluation, checkpoints, the non-finite guard (no prior, no shaping: no audit)
+    keeper = Keeper(args, task, envs, {"agent": agent, "optimizer": optimizer, "rnd": rnd,
+                                       "rnd_obs_norm": rnd.obs_norm, "int_return_norm": ret_norm}, METRICS)
+    policy = agent.greedy(act_space, device)
+    keeper.run.start()
     global_step = 0
     try:
-        if run.resuming:                              # continue from checkpoint.pt
+        if keeper.resuming:                            # not in RND-PPO: continue from checkpoint.pt
             state = keeper.resume()
             obs, global_step, first, int_return = (state[k] for k in ("obs", "step", "update", "int_return"))
             first += 1
         else:
             obs, info = envs.reset(seed=args.seed)
-            run.maybe_evaluate(0, policy, 0.0)
+            keeper.maybe_evaluate(0, policy, 0.0)
             first = 1
 
         for update in range(first, num_updates + 1):
             lr = args.learning_rate * (1.0 - (update - 1) / num_updates) if args.anneal_lr else args.learning_rate
             optimizer.param_groups[0]["lr"] = lr
 
-            # ---- collect a T-step rollout from pi_theta --------------------------------------
+            # ---- collect a T-step rollout from pi_theta ----------------------------------------
             for t in range(T):
                 global_step += n
                 obs_t = obs_tensor(obs, device)
@@ -147,23 +215,23 @@ def train(args: Args, task) -> dict:
                 b_obs[t], b_act[t], b_logp[t], b_val[t] = obs_t, action, logp, value
                 next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
                 done = np.logical_or(terminated, truncated)
-                keeper.check(global_step, observation=next_obs, reward=reward)   # the non-finite guard
-                run.track(reward, terminated, truncated, global_step)
+                keeper.check(global_step, observation=next_obs, reward=reward)   # not in RND-PPO: the guard
+                keeper.track(reward, terminated, truncated, global_step)
                 b_rew[t] = torch.as_tensor(reward, dtype=torch.float32, device=device)
                 b_term[t] = torch.as_tensor(terminated, device=device)
                 b_trunc[t] = torch.as_tensor(truncated, device=device)
-                # the real s' of every transition: the RND input, and V(s') where an episode ended
+                # the real s' of every transition: the RND input, and V_E(real final obs) at a time limit
                 real = obs_tensor(real_next_obs(next_obs, info, done), device)
                 b_next[t] = real
-                if truncated.any():                     # V_E(real final obs) for the time-limit bootstrap
+                if truncated.any():
                     mask = torch.as_tensor(truncated, device=device)
                     with torch.no_grad():
                         b_nextv[t, mask] = agent.value(real[mask])
                 obs = next_obs
-                run.maybe_evaluate(global_step, policy, 0.0)
-                if run.should_stop:
+                keeper.maybe_evaluate(global_step, policy, 0.0)     # not in RND-PPO: evaluation
+                if keeper.should_stop:
                     break
-            if run.should_stop:
+            if keeper.should_stop:
                 break
 
             # ---- the intrinsic reward: prediction error on the normalised s', over a running std
@@ -173,7 +241,7 @@ def train(args: Args, task) -> dict:
                 int_raw = rnd(rnd.normalise(flat_next)).reshape(T, n)
             raw_np = int_raw.cpu().numpy().astype(np.float64)
             disc = np.zeros((T, n))
-            for t in range(T):                          # the discounted intrinsic return, per env
+            for t in range(T):                          # the discounted intrinsic return, per env, never reset
                 int_return = int_return * args.int_gamma + raw_np[t]
                 disc[t] = int_return
             ret_norm.update(disc.reshape(-1, 1))
@@ -219,27 +287,24 @@ def train(args: Args, task) -> dict:
                     optimizer.zero_grad()
                     loss.backward()
                     grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm)
-                    keeper.check(global_step, loss=loss, gradient_norm=grad_norm)   # the non-finite guard
+                    keeper.check(global_step, loss=loss, gradient_norm=grad_norm)   # not in RND-PPO: the guard
                     optimizer.step()
                     for key, val in (("policy_loss", pg_loss.item()), ("value_loss", v_e.item()),
                                      ("value_loss_int", v_i.item()), ("rnd_loss", rnd_loss.item()),
                                      ("entropy", entropy.item()), *info_pg.items()):
                         stats[key].append(val)
 
+            # not in RND-PPO: the update's metrics, the parameters' guard, a checkpoint when due
             var_ret = f_ret[:, 0].var()
             explained = float(1 - (f_ret[:, 0] - f_val[:, 0]).var() / var_ret) if var_ret > 0 else float("nan")
-            run.log(global_step, **{k: float(np.mean(v)) for k, v in stats.items()}, explained_variance=explained,
-                    intrinsic_reward=float(int_raw.mean()), int_weight=int_weight, learning_rate=lr)
-            # finite parameters?  checkpoint when due or on SIGTERM/SIGINT (then stop)
-            keeper.after_update(global_step, update=update, obs=obs, info=info, int_return=int_return.copy())
-
-        keeper.check_parameters(global_step)
-        run.final_evaluate(global_step, policy)       # the final policy's evaluation
-        summary = run.finish(global_step)
-    except NonFiniteError as exc:                     # stop, mark the run failed
+            keeper.log(global_step, **{k: float(np.mean(v)) for k, v in stats.items()}, explained_variance=explained,
+                       intrinsic_reward=float(int_raw.mean()), int_weight=int_weight, learning_rate=lr)
+            keeper.check_parameters(global_step)
+            keeper.maybe_save(global_step, update=update, obs=obs, info=info, int_return=int_return.copy())
+        summary = keeper.finish(global_step, policy)   # not in RND-PPO: the final policy's evaluation
+    except NonFiniteError as exc:                      # not in RND-PPO: stop, mark the run failed
         summary = keeper.fail(exc, global_step)
     finally:
         keeper.close()
         envs.close()
-    summary["run_dir"] = str(run.dir)
     return summary

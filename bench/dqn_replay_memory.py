@@ -19,7 +19,9 @@ import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
-from algorithms.dqn import ReplayBuffer  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+
+from runkeeper.replay import ReplayBuffer  # noqa: E402
 from predicates.registry import get_task  # noqa: E402
 
 
@@ -38,7 +40,7 @@ def main(capacity: int = 500_000) -> None:
     print(f"Pong-RAM observation space: {space.shape} {space.dtype}; capacity {capacity:,}")
     for extras in ((), ("reward", "phi_s", "phi_next", "violation")):
         before = rss_mb()
-        rb = ReplayBuffer(capacity, 1, space, extras=extras)
+        rb = ReplayBuffer(capacity, 1, space, spaces.Discrete(6), extras=extras)
         for a in (rb.obs, rb.actions, rb.rewards, rb.terminated, rb.truncated, *rb.extras.values()):
             a.fill(1)                                             # touch every page
         grown = rss_mb() - before

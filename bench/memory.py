@@ -59,7 +59,8 @@ def child(algo: str, env: str, steps: int, fill: bool, extra: list[str]) -> None
     info = {}
     if fill:
         import numpy as np
-        original = module.ReplayBuffer.__init__
+        from runkeeper import replay
+        original = replay.ReplayBuffer.__init__
 
         def filled(self, *a, **kw):                     # write every array end to end: all pages resident
             original(self, *a, **kw)
@@ -73,7 +74,7 @@ def child(algo: str, env: str, steps: int, fill: bool, extra: list[str]) -> None
             info["replay_mb_filled"] = round(self.nbytes / 2 ** 20, 1)
             info["replay_rows"] = self.rows * self.n
 
-        module.ReplayBuffer.__init__ = filled
+        replay.ReplayBuffer.__init__ = filled            # the one buffer of DQN and SAC
     summary = module.train(args, task)
     info.update({k: summary[k] for k in ("replay_mb", "budget_used") if k in summary})
     info["buffer_size"] = getattr(args, "buffer_size", None)

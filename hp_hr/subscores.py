@@ -21,6 +21,7 @@ eta and kappa are not given in the paper; our defaults (1.0, 0.5) are listed in 
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from hp_hr.memory import SlotStats
 
@@ -67,3 +68,15 @@ def lookahead_from_info(info: dict, n_actions: int, num_envs: int):
 def progress_signal(reward: np.ndarray, phi_s: np.ndarray, phi_next: np.ndarray) -> np.ndarray:
     """The quantity the memory averages for dana: r + max(Phi(s') - Phi(s), 0)."""
     return np.asarray(reward, np.float64) + np.maximum(np.asarray(phi_next) - np.asarray(phi_s), 0.0)
+
+
+def soft_advantage(logits: torch.Tensor) -> torch.Tensor:
+    """danda's A_hat from a policy's own logits (A2C/PPO with ``--danda soft``): log pi(a|s) + H(pi(.|s)).
+
+    For a softmax policy log pi(a|s) is the soft advantage (Q(s,a) - V_soft(s)) / temperature; adding
+    the entropy centres it, so that E_{a~pi}[A_hat(s, a)] = 0 like a true advantage.  It favours what
+    pi already prefers; the default reading (``--danda td``) reads the memory's E[delta | s, a] instead.
+    """
+    logp = torch.log_softmax(logits, dim=-1)
+    entropy = -(logp.exp() * logp).sum(-1, keepdim=True)
+    return logp + entropy

@@ -132,6 +132,74 @@ class AuditLog:
             self.fh.close()
 
 
+class Audit:
+    """What an algorithm's loop calls: sub-env 0's decisions and shaped rewards, recorded when due.
+
+    It knows the inputs every learner has: the state id is the SimHash code of the observation (the
+    HP memory's), the predicate names and alpha come from the task's envs, and continuous learners
+    name their K candidates ("candidate k of K"; the base policy over them is uniform, since pi_theta
+    drew them).  On when the prior or the shaping is on, unless ``--no-audit``.  It reads what the loop
+    computed anyway and draws no random numbers.
+    """
+
+    def __init__(self, args, run_dir: Path, task, envs, hook, resume: bool = False, candidates: int = 0):
+        from hp_hr.potential import PredicateWrapper
+        from runkeeper.envs import action_names
+        self.hook = hook
+        self.names = tuple(task.predicate_names)
+        first = envs.envs[0]
+        alpha = np.asarray(first.alpha if isinstance(first, PredicateWrapper) else (), dtype=np.float64)
+        discrete = hasattr(first.action_space, "n")
+        actions = ([f"candidate {k} of {candidates}" for k in range(candidates)] if candidates
+                   else action_names(first) if discrete else [])
+        on = args.audit and (hook is not None or (args.lam != 0 and alpha.size > 0))
+        self.log = AuditLog(run_dir, args.total_steps, hook.prior if hook is not None else None, actions, self.names,
+                            alpha, args.gamma, args.lam, max_records=args.audit_records, enabled=on, resume=resume)
+
+    def decision_due(self, step: int) -> bool:
+        return self.log.decision_due(step)
+
+    def reward_due(self, step: int) -> bool:
+        return self.log.reward_due(step)
+
+    def _state(self, obs) -> int:
+        return int(self.hook.memory.codes(np.asarray(obs)[:1])[0])
+
+    def decision(self, step: int, obs, action, logits, h_hat, beta: float, branch: str = "sample") -> None:
+        """A sampled decision of sub-env 0: ``action [B]``, pi_theta's ``logits [B, A]`` (None: uniform
+        over K candidates), ``h_hat [B, A, 4]``; tensors or arrays."""
+        if self.log.decision_due(step):
+            h = torch.as_tensor(np.asarray(h_hat[0].cpu() if isinstance(h_hat, torch.Tensor) else h_hat[0]))
+            base = torch.zeros(h.shape[0]) if logits is None else torch.as_tensor(
+                logits[0].cpu() if isinstance(logits, torch.Tensor) else logits[0])
+            self.log.decision(step, self._state(obs), int(action[0]), base, h, beta, branch=branch)
+
+    def greedy(self, step: int, obs, action, q: np.ndarray, h_hat: np.ndarray, beta: float) -> None:
+        """An argmax decision of sub-env 0 (DQN's Alg. 1 l.6), explained by its margin."""
+        if self.log.decision_due(step):
+            self.log.greedy_decision(step, self._state(obs), int(action[0]), q[0], h_hat[0], beta)
+
+    def reward(self, step: int, reward, shaped, psi_s, info: dict, terminated, truncated) -> None:
+        """Sub-env 0's shaped reward with its per-predicate increments; ``psi_s`` are the predicates of
+        the states the step started from, ``info`` the step's (the real s' where an episode ended)."""
+        if self.log.reward_due(step):
+            from hp_hr.potential import final_info_field
+            done = np.logical_or(terminated, truncated)
+            psi_next = final_info_field(info, "psi", done)[0]
+            self.log.reward(step, float(reward[0]), float(shaped[0]), np.asarray(psi_s[0]), psi_next,
+                            bool(terminated[0]), self.names)
+
+    def state_dict(self) -> dict:
+        return self.log.state_dict()
+
+    def load_state_dict(self, state: dict | None) -> None:
+        if state is not None:
+            self.log.load_state_dict(state)
+
+    def close(self) -> None:
+        self.log.close()
+
+
 # --------------------------------------------------------------------------------------------
 # Reading and explaining
 # --------------------------------------------------------------------------------------------

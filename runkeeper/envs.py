@@ -10,6 +10,8 @@ from typing import Sequence
 
 import gymnasium as gym
 import numpy as np
+import torch
+from gymnasium import spaces
 
 from hp_hr.potential import final_info_field  # noqa: F401  (re-exported for learners)
 
@@ -52,3 +54,17 @@ def action_names(env: gym.Env) -> list[str]:
         by_value = {int(m.value): name for name, m in actions.__members__.items()}
         return [by_value.get(i, str(i)) for i in range(n)]
     return [str(a) for a in range(n)]
+
+
+def obs_tensor(obs: np.ndarray, device) -> torch.Tensor:
+    """Observations as a tensor: uint8 stays uint8 (the encoder scales it), the rest float32."""
+    obs = np.asarray(obs)
+    return torch.as_tensor(obs if obs.dtype == np.uint8 else obs.astype(np.float32), device=device)
+
+
+def env_action(action: torch.Tensor, action_space: spaces.Space) -> np.ndarray:
+    """What the env receives: discrete indices, or Gaussian samples clipped to the action bounds."""
+    a = action.cpu().numpy()
+    if isinstance(action_space, spaces.Box):
+        return np.clip(a, action_space.low, action_space.high).astype(action_space.dtype)
+    return a

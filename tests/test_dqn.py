@@ -54,29 +54,6 @@ def test_td_target_hand_batch_terminated_and_truncated():
     torch.testing.assert_close(y, expected)
 
 
-def test_replay_gives_real_final_obs_at_truncation_and_never_the_newest():
-    space = spaces.Box(0, 255, shape=(1,), dtype=np.uint8)
-    rb = dqn.ReplayBuffer(capacity=8, num_envs=1, obs_space=space)
-    assert rb.obs.dtype == np.uint8                               # compact storage for uint8 spaces
-    expect_next = {}
-    # a stream of 14 steps in a ring of 8: obs t, s' = t+1 unless the episode ended
-    for t in range(14):
-        term, trunc = t == 7, t in (5, 9)
-        real_next = np.array([[200 + t if trunc else (99 if term else t + 1)]], dtype=np.uint8)
-        rb.add(np.array([[t]], np.uint8), np.array([t % 2]), np.array([float(t)]), np.array([term]),
-               np.array([trunc]), real_next)
-        expect_next[t] = None if term else int(real_next[0, 0])
-    assert len(rb) == 8 and set(rb.final_obs) == {(9 % 8, 0)}      # t=5's row (and final obs) was overwritten
-    b = rb.sample(500, np.random.default_rng(0))
-    seen = set()
-    for o, no, r, d in zip(b.obs[:, 0], b.next_obs[:, 0], b.rewards, b.terminated):
-        t = int(o)
-        seen.add(t)
-        assert r == float(t) and d == float(t == 7)
-        if expect_next[t] is not None:
-            assert int(no) == expect_next[t]
-    assert seen == set(range(6, 13))                              # 6..13 stored, the newest (13) never sampled
-
 
 # ---- Alg. 1 l.5-6: heuristic-biased selection ----------------------------------------------
 

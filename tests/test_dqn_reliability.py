@@ -19,6 +19,7 @@ import torch
 import run as run_py
 from algorithms import dqn
 from runkeeper import checkpoint as ckpt_mod
+from runkeeper import keeper as keeper_mod
 from runkeeper.audit import AUDIT_FILE, check_record, read_audit
 from runkeeper.checkpoint import CHECKPOINT_FILE, load_checkpoint
 from runkeeper.cli import UsageError, resolve
@@ -100,7 +101,7 @@ def term_after_first_checkpoint(monkeypatch) -> None:
             sent.append(state["step"])
             os.kill(os.getpid(), signal.SIGTERM)
         return path
-    monkeypatch.setattr(dqn, "save_checkpoint", save_then_term)
+    monkeypatch.setattr(keeper_mod, "save_checkpoint", save_then_term)
 
 
 def test_sigterm_saves_and_exits_then_the_run_resumes_exactly(tmp_path, monkeypatch, capsys):
@@ -112,7 +113,7 @@ def test_sigterm_saves_and_exits_then_the_run_resumes_exactly(tmp_path, monkeypa
         run_py.main(argv + ["--out", str(out)])
     assert exc.value.code == 128 + signal.SIGTERM
     err = capsys.readouterr().err
-    assert "SIGTERM at step 250: checkpoint saved; run the same command again to resume" in err
+    assert "SIGTERM at step 250: checkpoint saved in" in err and "run the same command again to resume" in err
     run_dir = folder(out, "dqn")
     assert not (run_dir / "summary.json").exists() and (run_dir / CHECKPOINT_FILE).exists()
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL      # the handler was given back
@@ -139,9 +140,9 @@ def test_atari_resumes_with_new_episodes_and_finishes(tmp_path, monkeypatch, cap
     term_after_first_checkpoint(monkeypatch)
     with pytest.raises(SystemExit):
         run_py.main(argv)
-    monkeypatch.setattr(dqn, "save_checkpoint", ckpt_mod.save_checkpoint)
+    monkeypatch.setattr(keeper_mod, "save_checkpoint", ckpt_mod.save_checkpoint)
     assert run_py.main(argv) == 0
-    assert "cannot be restored; they start new episodes at step 128" in capsys.readouterr().err
+    assert "cannot be saved; resuming at step 128 with freshly reset episodes" in capsys.readouterr().err
     run_dir = tmp_path / "Pong-RAM" / "h-dqn" / "seed0"
     assert [int(r["step"]) for r in rows(run_dir / "evals.csv")] == [0, 200, 400]
     episodes = [r for r in rows(run_dir / "train.csv") if r["episode_length"]]
@@ -184,10 +185,10 @@ def test_non_finite_update_stops_and_marks_the_run_failed(tmp_path, monkeypatch,
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "failed" and summary["reason"] == f"non-finite {where} at step 896"
     err = capsys.readouterr().err
-    assert f"non-finite {where} at step 896" in err and "marked failed" in err
+    assert f"non-finite {where} at step 896" in err and "summary.json marks it failed" in err
     ck = load_checkpoint(run_dir)                                   # the last good checkpoint is kept
     assert ck["step"] == 750
-    assert all(torch.isfinite(v).all() for v in ck["q_net"].values())
+    assert all(torch.isfinite(v).all() for v in ck["parts"]["q_net"].values())
     assert int(rows(run_dir / "evals.csv")[-1]["step"]) == 750       # no evaluation of a broken network
 
 
@@ -238,16 +239,20 @@ def test_unwritable_or_full_out_fails_at_start(tmp_path, monkeypatch, capsys):
 
 
 def test_disk_estimate_covers_two_checkpoints_of_a_full_replay():
-    task = registry.get_task("Pong-RAM")
-    args, _ = make_args(["--algo", "h-dqn", "--env", "Pong-RAM", "--out", "/tmp"])
-    env = task.make_env()
-    need = dqn.disk_bytes_needed(args, env.observation_space, int(env.action_space.n), task.network)
+    """runkeeper.keeper.part_bytes: the paper's 5e5 Pong-RAM transitions of 128 RAM bytes + 26 bytes
+    of fields in a checkpoint; a short run is charged only for the rows it can fill."""
+    from gymnasium import spaces
+    from runkeeper.replay import ReplayBuffer
+    env = registry.get_task("Pong-RAM").make_env()
+    rb = ReplayBuffer(500_000, 1, env.observation_space, env.action_space,
+                      extras=("reward", "phi_s", "phi_next", "violation"))
     env.close()
-    # 5e5 transitions of 128 RAM bytes + 26 bytes of fields, twice, plus the memory table: ~180 MB
     replay = 500_000 * (128 + 4 + 4 + 1 + 1 + 16)
-    assert 2 * replay < need < 2 * replay + 120 * 2 ** 20
-    args.checkpoint_every = 0
-    assert dqn.disk_bytes_needed(args, env.observation_space, 6, task.network) < 10 * 2 ** 20
+    assert replay <= keeper_mod.part_bytes(rb, 2_500_000) < replay + 2 ** 20
+    assert keeper_mod.part_bytes(rb, 1000) < 200 * 1000
+    net = dqn.QNetwork(spaces.Box(0, 255, (128,), np.uint8), 6, "mlp")
+    n_params = sum(p.numel() for p in net.parameters())
+    assert keeper_mod.part_bytes(net, 10) == 3 * 4 * n_params       # the weights and Adam's two moments
 
 
 # ---- resumption is refused, with one clear line, where it cannot be right --------------------------
@@ -259,7 +264,7 @@ def test_resume_refuses_other_settings_and_unreadable_checkpoints(tmp_path):
     run_dir = folder(tmp_path, "dqn")
     (run_dir / "summary.json").unlink()                             # now it looks interrupted at step 750
     other, task = make_args(argv + ["--learning-rate", "0.001"])
-    with pytest.raises(UsageError, match=r"other settings \(--learning-rate 0.00025\)"):
+    with pytest.raises(UsageError, match=r"was made with --learning-rate 0.00025 \(now 0.001\)"):
         dqn.train(other, task)
     (run_dir / CHECKPOINT_FILE).write_bytes(b"not a checkpoint")
     same, task = make_args(argv)
@@ -315,23 +320,3 @@ def test_audit_changes_nothing(tmp_path):
         params.append(box["q_net"].state_dict())
         assert (Path(summary["run_dir"]) / AUDIT_FILE).exists() == (flag == "--audit")
     assert evals[0] == evals[1] and all(torch.equal(params[0][k], params[1][k]) for k in params[0])
-
-
-def test_replay_state_round_trip_is_compact():
-    space = gym.spaces.Box(0, 255, shape=(3,), dtype=np.uint8)
-    rb = dqn.ReplayBuffer(100, 2, space, extras=("reward",))
-    for t in range(7):
-        rb.add(np.full((2, 3), t, np.uint8), np.array([t, t]), np.array([t, -t], np.float32),
-               np.array([False, t == 4]), np.array([t == 3, False]), np.full((2, 3), 100 + t, np.uint8),
-               reward=np.array([1.0, 2.0]))
-    d = rb.state_dict()
-    assert d["fields"]["obs"].shape == (7, 2, 3)                     # only the filled rows
-    rb2 = dqn.ReplayBuffer(100, 2, space, extras=("reward",))
-    rb2.load_state_dict(d)
-    g1, g2 = np.random.default_rng(5), np.random.default_rng(5)
-    b1, b2 = rb.sample(64, g1), rb2.sample(64, g2)
-    for x, y in zip(b1[:5], b2[:5]):
-        np.testing.assert_array_equal(x, y)
-    assert rb2.final_obs.keys() == {(3, 0)} and len(rb2) == len(rb)
-    with pytest.raises(ValueError, match="--buffer-size"):
-        dqn.ReplayBuffer(50, 2, space, extras=("reward",)).load_state_dict(d)

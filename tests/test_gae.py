@@ -1,10 +1,11 @@
-"""GAE with the time-limit bootstrap (algorithms/ppo.py: gae), by hand and on a real vector env."""
+"""GAE with the time-limit bootstrap, by hand and on a real vector env.  Each of ppo.py, a2c.py and
+rnd_ppo.py holds its own copy (each file reads on its own); these tests hold all three to one answer."""
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from algorithms import ppo
+from algorithms import a2c, ppo, rnd_ppo
 from runkeeper.cli import resolve
 from runkeeper.envs import real_next_obs
 from predicates.task import DISCRETE_ALGOS, Task
@@ -14,22 +15,24 @@ def t(x):
     return torch.tensor(x, dtype=torch.float32)[:, None]        # [T] -> [T, N=1]
 
 
-def test_gae_matches_hand_computation():
+@pytest.mark.parametrize("module", [ppo, a2c, rnd_ppo], ids=["ppo", "a2c", "rnd_ppo"])
+def test_gae_matches_hand_computation(module):
     # T = 4, gamma 0.9, lambda 0.8 (gamma * lambda = 0.72); a time limit at t = 1, a termination at t = 3
     rewards, values = t([1, 0, 2, 1]), t([0.5, 0.4, 0.3, 0.2])
     next_values = t([0.4, 7.0, 0.2, 0.6])       # 7.0: V of the real final observation at the time limit
     terminated, truncated = t([0, 0, 0, 1]).bool(), t([0, 1, 0, 0]).bool()
-    adv, ret = ppo.gae(rewards, values, next_values, terminated, truncated, 0.9, 0.8)
+    adv, ret = module.gae(rewards, values, next_values, terminated, truncated, 0.9, 0.8)
     # deltas: 1+.9*.4-.5 = .86;  0+.9*7-.4 = 5.9;  2+.9*.2-.3 = 1.88;  1+0-.2 = .8 (terminal: no bootstrap)
     # A3 = .8; A2 = 1.88 + .72*.8 = 2.456; A1 = 5.9 (trace cut at the time limit); A0 = .86 + .72*5.9 = 5.108
     assert adv[:, 0].tolist() == pytest.approx([5.108, 5.9, 2.456, 0.8], abs=1e-6)
     assert ret[:, 0].tolist() == pytest.approx([5.608, 6.3, 2.756, 1.0], abs=1e-6)
 
 
-def test_gae_lambda_one_is_the_discounted_return():
+@pytest.mark.parametrize("module", [ppo, a2c, rnd_ppo], ids=["ppo", "a2c", "rnd_ppo"])
+def test_gae_lambda_one_is_the_discounted_return(module):
     rewards = t([1.0, 2.0, 3.0])
     zeros = torch.zeros(3, 1, dtype=torch.bool)
-    adv, ret = ppo.gae(rewards, torch.zeros(3, 1), torch.zeros(3, 1), zeros, zeros, 0.5, 1.0)
+    adv, ret = module.gae(rewards, torch.zeros(3, 1), torch.zeros(3, 1), zeros, zeros, 0.5, 1.0)
     assert ret[:, 0].tolist() == pytest.approx([1 + 0.5 * 2 + 0.25 * 3, 2 + 0.5 * 3, 3.0])
 
 
@@ -107,8 +110,7 @@ def test_ppo_bootstraps_from_the_real_final_observation(monkeypatch, tmp_path):
 
 
 def test_a2c_bootstraps_from_the_real_final_observation(monkeypatch, tmp_path):
-    """A2C shares ``gae`` with PPO; its rollout too passes V(final obs) at a time limit."""
-    from algorithms import a2c
+    """A2C's rollout too passes V(final obs) at a time limit."""
     task = Task(name="PaysOne", gym_id="PaysOne", build=lambda train: gym.wrappers.TimeLimit(PaysOne(), 3),
                 domain="test", action="discrete", network="mlp", budget=40, eval_every=40,
                 eval_episodes=1, algos=DISCRETE_ALGOS)

@@ -12,6 +12,7 @@ from algorithms import ppo
 from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
                       p_last, spy_on)
 from hp_hr.schedules import beta_schedule
+from hp_hr.subscores import soft_advantage
 from runkeeper.runlog import run_dir
 from predicates.registry import all_tasks, get_task
 
@@ -62,7 +63,7 @@ def test_policy_and_value_loss_match_hand_computation():
 
 def test_soft_advantage_is_log_pi_plus_entropy_and_centred():
     logits = torch.tensor([[1.0, 0.0, -1.0], [2.0, 2.0, 2.0]])
-    a_hat = ppo.soft_advantage(logits)
+    a_hat = soft_advantage(logits)
     p = torch.softmax(logits, -1)
     h = -(p * p.log()).sum(-1, keepdim=True)
     assert torch.allclose(a_hat, p.log() + h, atol=1e-6)

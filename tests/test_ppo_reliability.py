@@ -201,7 +201,8 @@ def test_continuous_h_ppo_audits_the_candidate_pick(tmp_path):
             "--out", str(tmp_path)]
     assert entry.main(args) == 0
     header, records = read_audit(run_dir(tmp_path, "Pendulum-v1", "h-ppo", 0))
-    assert header["action_names"] == [f"candidate {k}" for k in range(4)]
+    assert header["action_names"] == [f"candidate {k} of 4" for k in range(4)]
+    assert all(r["branch"] == "sir" for r in records if r["kind"] == "decision")
     decisions = [r for r in records if r["kind"] == "decision"]
     assert decisions and all(check_record(r) for r in decisions)
     assert all(abs(r["p_base"] - 0.25) < 1e-9 for r in decisions)            # pi_theta drew the 4 candidates
@@ -232,6 +233,6 @@ def test_an_env_that_cannot_be_saved_resumes_with_fresh_episodes_and_finishes(tm
     (folder / "summary.json").unlink()                  # as if the run had been killed after its checkpoint
     capsys.readouterr()
     assert entry.main(args) == 0
-    assert "not bit-exact" in capsys.readouterr().err
+    assert "freshly reset episodes (the continuation is not bit-identical)" in capsys.readouterr().err
     assert [int(r["step"]) for r in read_csv(folder / "evals.csv", ())] == [0, 64, 128]
     assert json.loads((folder / "summary.json").read_text())["status"] == "finished"

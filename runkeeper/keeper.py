@@ -1,0 +1,216 @@
+"""The Keeper: one object per training run for everything the paper's pseudocode does not describe.
+
+An algorithm file creates it once, after its networks, and calls it in a few marked one-liners:
+
+    keeper = Keeper(args, task, envs, parts={"agent": agent, "optimizer": opt, "hook": hook},
+                    metrics=METRICS, rngs={"replay": rng_replay}, hook=hook)
+    if keeper.resuming:  state = keeper.resume()          # the loop's saved variables
+    ...
+    keeper.track(reward, terminated, truncated, step)      # training-episode statistics
+    keeper.check(step, loss=loss, gradient_norm=g)         # the non-finite guard
+    keeper.maybe_evaluate(step, policy, beta_t)            # evaluation (and early stopping)
+    keeper.maybe_save(step, obs=obs, ...)                  # checkpoint when due or on SIGTERM/SIGINT
+    return keeper.finish(step, policy)                     # last evaluation, summary.json
+
+What it holds: the run folder and its logs (``runkeeper.runlog.Run``), the audit trail of Sec. III-D
+(``keeper.audit``, ``runkeeper.audit.Audit``), checkpoints with resumption, the signal handler and
+the non-finite guard.
+
+Checkpoints (``checkpoint.pt``, written atomically) carry every part's ``state_dict`` (networks,
+optimisers, the HP hook's normaliser and memory, replay buffers, running normalisers), the global
+random generators and the named numpy generators in ``rngs``, the pickled envs where they can be
+restored exactly, the logs' state, the audit trail's length and whatever loop variables the
+algorithm passes to ``maybe_save``.  A continuation must use the same arguments except those in
+``RESUME_FREE``; it restores the random state last, so nothing drawn before it shifts the stream,
+and so continues bit for bit where the envs can be saved (classic control, MiniGrid, Sokoban).  ALE,
+Box2D and procgen envs cannot: their episodes restart, seeded with ``seed + step``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import signal
+import sys
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from hp_hr.potential import vector_phi
+from runkeeper.audit import Audit
+from runkeeper.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_output_dir, env_state,
+                                  load_checkpoint, rng_state, save_checkpoint, set_env_state, set_rng_state)
+from runkeeper.cli import UsageError
+from runkeeper.runlog import Run
+
+CHECKPOINT_FORMAT = 2
+#: arguments a continuation may change: they alter nothing that is computed
+RESUME_FREE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "out", "audit", "audit_records")
+LOG_BYTES = 64 * 2 ** 20
+
+
+def part_bytes(part: Any, total_steps: int) -> int:
+    """Bytes a part takes in a checkpoint: a network with Adam's two moments, or what the part reports."""
+    if isinstance(part, nn.Module):
+        return 3 * sum(p.numel() * p.element_size() for p in part.parameters())
+    if hasattr(part, "checkpoint_bytes"):
+        return int(part.checkpoint_bytes(total_steps))
+    return 0
+
+
+class Keeper:
+    """Run-keeping for one training run (see the module docstring)."""
+
+    def __init__(self, args, task, envs, parts: dict[str, Any], metrics=(), rngs: dict | None = None,
+                 hook=None, candidates: int = 0):
+        self.args, self.task, self.envs = args, task, envs
+        self.parts = {k: v for k, v in parts.items() if v is not None}
+        self.rngs = dict(rngs or {})
+        # fail now, not hours later: --out must be writable and hold two checkpoints and the logs
+        needed = sum(part_bytes(p, args.total_steps) for p in self.parts.values())
+        try:
+            check_output_dir(args.out, (2 * needed if args.checkpoint_every > 0 else 0) + LOG_BYTES)
+        except OSError as exc:                                    # PermissionError included
+            raise UsageError(str(exc)) from None
+        self.run = Run(args, task, metrics=metrics)
+        self.audit = Audit(args, self.run.dir, task, envs, hook, resume=self.run.resuming, candidates=candidates)
+        self.every = int(args.checkpoint_every)
+        self.next_save = self.every if self.every > 0 else math.inf
+        self.saved_step: int | None = None
+        self.flag = SignalFlag()
+
+    # ---- the run log (runkeeper.runlog.Run) ------------------------------------------------
+    @property
+    def resuming(self) -> bool:
+        return self.run.resuming
+
+    @property
+    def should_stop(self) -> bool:
+        return self.run.should_stop
+
+    @property
+    def dir(self):
+        return self.run.dir
+
+    def track(self, rewards, terminated, truncated, step: int) -> None:
+        self.run.track(rewards, terminated, truncated, step)
+
+    def log(self, step: int, **metrics) -> None:
+        self.run.log(step, **metrics)
+
+    def eval_due(self, step: int) -> bool:
+        return self.run.eval_due(step)
+
+    def maybe_evaluate(self, step: int, policy: Callable, beta: float = 0.0) -> bool:
+        """Evaluate when due; the parameters are checked first (a NaN weight must not be evaluated)."""
+        if not self.run.eval_due(step):
+            return False
+        self.check_parameters(step)
+        return self.run.maybe_evaluate(step, policy, beta)
+
+    # ---- the non-finite guard --------------------------------------------------------------
+    def check(self, step: int, **quantities) -> None:
+        """Raise ``NonFiniteError`` naming the first quantity (loss, gradient norm, observation ...)
+        that holds a NaN or inf; integer data (uint8 images) cannot and is skipped."""
+        for name, value in quantities.items():
+            floating = value.is_floating_point() if isinstance(value, torch.Tensor) else \
+                np.asarray(value).dtype.kind == "f"
+            if floating:
+                check_finite(name.replace("_", " "), value, step)
+
+    def check_parameters(self, step: int) -> None:
+        for name, part in self.parts.items():
+            if isinstance(part, nn.Module):
+                for pname, p in part.named_parameters():
+                    if not torch.isfinite(p).all():
+                        raise NonFiniteError(f"non-finite {name} parameter {pname} at step {step}")
+
+    # ---- checkpoints -----------------------------------------------------------------------
+    def maybe_save(self, step: int, **loop) -> None:
+        """Write checkpoint.pt when ``--checkpoint-every`` says so or a signal arrived, with the loop
+        variables the continuation needs.  After a signal the process ends with status 128 + signum
+        and no summary.json: the run is unfinished, not failed, and the same command continues it."""
+        if step < self.next_save and not self.flag.requested:
+            return
+        self.check_parameters(step)                       # a bad checkpoint must never replace a good one
+        while self.next_save <= step:
+            self.next_save += self.every
+        if self.every > 0:
+            save_checkpoint(self.run.dir, {
+                "format": CHECKPOINT_FORMAT, "args": self._fingerprint(self.args), "step": step,
+                "parts": {k: v.state_dict() for k, v in self.parts.items()}, "rng": rng_state(),
+                "rngs": {k: g.bit_generator.state for k, g in self.rngs.items()},
+                "envs": env_state(self.envs), "run": self.run.state_dict(), "loop": loop,
+                "next_save": self.next_save, "audit": self.audit.state_dict()})
+            self.saved_step = step
+        if self.flag.requested:
+            saved = (f"checkpoint saved in {self.run.dir}; run the same command again to resume (--fresh starts "
+                     "over)" if self.every > 0 else "no checkpoint (--checkpoint-every 0): the same command starts over")
+            print(f"run.py: {signal.Signals(self.flag.signum).name} at step {step}: {saved}", file=sys.stderr)
+            self.close()
+            self.envs.close()
+            raise SystemExit(128 + self.flag.signum)
+
+    def resume(self) -> dict:
+        """Load checkpoint.pt into every part, generator, env and log; return the loop variables saved
+        with it (and ``step``).  Where the envs cannot be restored, their episodes restart and the
+        returned ``obs``, ``info`` and ``phi_s`` are the new episodes' first."""
+        path = self.run.dir / "checkpoint.pt"
+        try:      # to the CPU, where RNG states must be; each part's load_state_dict moves it to its device
+            ckpt = load_checkpoint(self.run.dir, "cpu")
+        except Exception as exc:                          # noqa: BLE001 -- a truncated or foreign file
+            raise UsageError(f"--resume: {path} cannot be read ({type(exc).__name__}); start over with --fresh") from None
+        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+            raise UsageError(f"--resume: {path} was written by another version of this code (checkpoint "
+                             "format differs); start over with --fresh")
+        mine, saved = self._fingerprint(self.args), ckpt["args"]
+        defaults = {f.name: f.default for f in dataclasses.fields(self.args)}
+        # an argument the checkpoint does not know (added to the code since) must be at its default
+        diff = sorted(k for k in mine if mine[k] != saved.get(k, defaults.get(k)))
+        if diff:
+            flags = ", ".join(f"--{k.replace('_', '-')} {saved.get(k)!r} (now {mine[k]!r})" for k in diff)
+            raise UsageError(f"--resume: the checkpoint in {self.run.dir} was made with {flags}; use the same "
+                             "arguments, or --fresh to start over")
+        for k, part in self.parts.items():
+            part.load_state_dict(ckpt["parts"][k])
+        for k, g in self.rngs.items():
+            g.bit_generator.state = ckpt["rngs"][k]
+        loop, step = dict(ckpt["loop"]), ckpt["step"]
+        run_state = ckpt["run"]
+        if not set_env_state(self.envs, ckpt["envs"]):
+            print(f"note: the envs of {self.task.name} cannot be saved; resuming at step {step} with freshly "
+                  "reset episodes (the continuation is not bit-identical)", file=sys.stderr)
+            self.envs.action_space.seed(self.args.seed + step)
+            loop["obs"], loop["info"] = self.envs.reset(seed=self.args.seed + step)
+            loop["phi_s"] = vector_phi(loop["info"], self.envs.num_envs)
+            run_state = {**run_state, "ep_ret": None, "ep_len": None}      # the cut episodes are not logged
+        self.run.load_state_dict(run_state, step)
+        self.next_save, self.saved_step = ckpt["next_save"], step
+        self.audit.load_state_dict(ckpt["audit"])
+        set_rng_state(ckpt["rng"])                        # last: nothing above may draw after it
+        return {**loop, "step": step}
+
+    @staticmethod
+    def _fingerprint(args) -> dict:
+        return {k: v for k, v in dataclasses.asdict(args).items() if k not in RESUME_FREE}
+
+    # ---- the end ---------------------------------------------------------------------------
+    def finish(self, step: int, policy: Callable, beta: float = 0.0, **extra) -> dict:
+        """Check the final parameters, evaluate the final policy (unless done at this step) and write
+        summary.json; returns the summary with ``run_dir``."""
+        self.check_parameters(step)
+        self.run.final_evaluate(step, policy, beta)
+        return {**self.run.finish(step, **extra), "run_dir": str(self.run.dir)}
+
+    def fail(self, exc: NonFiniteError, step: int, **extra) -> dict:
+        """Stop on a non-finite quantity: summary.json says failed (naming it and the step); the last
+        good checkpoint stays."""
+        kept = (f"the last good checkpoint (step {self.saved_step}) stays in {self.run.dir}"
+                if self.saved_step is not None else "no checkpoint was written before it")
+        print(f"run.py: error: {exc}; the run stopped and summary.json marks it failed; {kept}", file=sys.stderr)
+        return {**self.run.finish(step, status="failed", reason=str(exc), **extra), "run_dir": str(self.run.dir)}
+
+    def close(self) -> None:
+        self.flag.restore()
+        self.audit.close()
