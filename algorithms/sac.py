@@ -36,21 +36,14 @@ With beta_t == 0 (plain SAC, ``h-sac --beta0 0``, or the end of the annealing) l
 action exactly as SAC does and the hook is never called: ``h-sac --beta0 0 --lam 0`` reproduces
 ``sac`` bit for bit with the same seed.
 
-Not in the pseudocode, but needed for runs of hours (docs/sac.md, "Reliability and the audit trail"):
-
-* a checkpoint every ``--checkpoint-every`` agent steps and on SIGTERM/SIGINT, taken at the top of
-  the loop (after the previous step's logs and evaluation): actor, critics, target critics, the
-  three Adam states, log(alpha), the replay's filled part, the hook's normaliser and hashed memory,
-  every random generator, the pickled envs with the current observation, the log and audit state.
-  The same command continues the run bit for bit where the envs pickle (classic control); Box2D
-  envs do not, so they are reset on resume and the run goes on (not bit for bit);
-* the non-finite guard: every update's three losses and the critic's and actor's gradient norms
-  (checked before the optimiser step, so a NaN never reaches the weights), the parameters at every
-  evaluation and checkpoint; a failure stops the run with summary.json status "failed";
-* the audit trail of Sec. III-D (``audit.jsonl``): sampled SIR decisions of sub-env 0 (the base
-  policy over the K candidates is uniform, since each was drawn from pi_theta, so the base logits
-  are zeros(K) and the biased probability is the SIR weight softmax(beta_t HP)_k) and shaped
-  rewards with their per-predicate increments; recording draws no random numbers.
+Run-keeping (``runkeeper.Keeper``; docs/sac.md, "Reliability and the audit trail") appears in the
+loop as one-line calls marked "not in the pseudocode": a checkpoint every ``--checkpoint-every``
+agent steps and on SIGTERM/SIGINT taken at the top of the loop, exact resumption where the envs can
+be saved (classic control; Box2D envs restart their episodes), the non-finite guard on every
+update's losses and gradient norms (before the optimiser step, so a NaN never reaches the weights)
+and on the parameters at every evaluation, and the audit trail of Sec. III-D: the SIR picks of
+sub-env 0 (the base policy over the K candidates is uniform, since pi_theta drew each of them) and
+the shaped rewards with their per-predicate increments.
 
 Run:  python run.py --algo h-sac --env BipedalWalker-v3
       python run.py --algo sac --env Pendulum-v1 --total-steps 10000 --learning-starts 1000
@@ -58,27 +51,23 @@ Run:  python run.py --algo h-sac --env BipedalWalker-v3
 from __future__ import annotations
 
 import math
-import signal
-import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from runkeeper.audit import AuditLog
-from runkeeper.checkpoint import (CHECKPOINT_FILE, NonFiniteError, SignalFlag, check_finite, check_output_dir,
-                              check_parameters, env_state, load_checkpoint, rng_state, save_checkpoint,
-                              set_env_state, set_rng_state)
+from hp_hr.hooks import PriorHook
+from hp_hr.potential import final_info_field, next_potential, shaped_reward, vector_phi
+from hp_hr.schedules import beta_schedule
+from hp_hr.sir import sir_select
+from runkeeper.checkpoint import NonFiniteError
 from runkeeper.cli import CommonArgs, UsageError, arg
 from runkeeper.envs import make_vector_env, real_next_obs
-from hp_hr.hooks import PriorHook
+from runkeeper.keeper import Keeper
 from runkeeper.networks import encoder
-from hp_hr.potential import PredicateWrapper, final_info_field, next_potential, shaped_reward, vector_phi
-from hp_hr.prior import kl_biased_vs_base
-from runkeeper.runlog import Run
-from hp_hr.schedules import beta_schedule
+from runkeeper.replay import ReplayBuffer
 from runkeeper.seeding import seed_everything
 
 
@@ -104,8 +93,6 @@ class Args(CommonArgs):
 
 METRICS = ("qf_loss", "actor_loss", "alpha", "entropy", "q_mean", "beta_t", "sir_kl")
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-CHECKPOINT_VERSION = 1          # bump when the checkpoint's contents change
-RESUME_MAY_DIFFER = ("quiet", "resume", "fresh", "device", "threads")   # flags a resumed run may change
 
 
 def validate(args: Args, task) -> None:
@@ -126,33 +113,6 @@ def validate(args: Args, task) -> None:
         raise UsageError(f"--gamma: expected a value in [0, 1], got {args.gamma}")
     if args.alpha_init <= 0 or args.lr <= 0:
         raise UsageError("--alpha-init and --lr: must be > 0")
-    # fail now, not hours later, when --out cannot hold this configuration's checkpoints
-    env = task.make_env(train=True, alpha=args.alpha_v)
-    try:
-        needed = disk_bytes_needed(args, env.observation_space, env.action_space, task.network)
-    finally:
-        env.close()
-    try:
-        check_output_dir(args.out, needed)
-    except OSError as exc:
-        raise UsageError(str(exc)) from None
-
-
-def disk_bytes_needed(args: Args, obs_space, act_space, network: str) -> int:
-    """An upper estimate of what this run writes: two checkpoints at a time (the atomic replacement
-    keeps the old one until the new one is complete), each holding the filled replay, the actor,
-    both twin critics and the three Adam states, and the hashed memory; plus the logs and audit."""
-    obs_bytes = int(np.prod(obs_space.shape)) * np.dtype(obs_space.dtype).itemsize
-    act_dim = int(np.prod(act_space.shape))
-    capacity = min(args.buffer_size, args.total_steps + args.num_envs)
-    replay = capacity * (2 * obs_bytes + 4 * act_dim + 4 * len(ReplayBuffer.COLUMNS))
-    n_actor = sum(p.numel() for p in Actor(obs_space, act_space, network).parameters())
-    n_q = sum(p.numel() for p in TwinQ(int(np.prod(obs_space.shape)), act_dim).parameters())
-    nets = 4 * (3 * n_actor + 4 * n_q)                   # weights + Adam's two moments; Q' without Adam
-    memory = 6 * 2 ** 18 * 8 if args.beta0 > 0 else 0    # HashedMemory's table (hp_hr/memory.py)
-    checkpoint = replay + nets + memory
-    logs = 8 * 2 ** 20 + 2 * 400 * args.audit_records
-    return (2 * checkpoint if args.checkpoint_every > 0 else 0) + logs
 
 
 # =============================================================================================
@@ -261,99 +221,37 @@ def candidate_advantage(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
     return q - q.mean(dim=1, keepdim=True)
 
 
-def sir_select(candidates: torch.Tensor, hp: torch.Tensor,
-               beta: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """l.6: pick a_k with probability softmax_k(beta * HP(s, a_k)); candidates [B, K, D], hp [B, K].
-
-    Sampling-importance-resampling: the candidates come from pi_theta, and the weights
-    pi'(a)/pi_theta(a) ∝ exp(beta * HP(s, a)), so the pick is distributed as pi' when K -> infinity.
-    Returns (chosen actions [B, D], selection probabilities [B, K], chosen indices [B]).
-    """
-    probs = torch.softmax(beta * hp, dim=-1)
-    idx = torch.multinomial(probs, 1).squeeze(1)
-    return candidates[torch.arange(candidates.shape[0], device=candidates.device), idx], probs, idx
-
-
-class ReplayBuffer:
-    """l.9: a ring buffer of numpy arrays.  Besides (s, a, r', s'_real, terminated) it keeps the native
-    reward, Phi(s), Phi(s') and the violation flag, which the hashed memory needs (l.16)."""
-
-    COLUMNS = ("reward", "terminated", "env_reward", "phi_s", "phi_next", "violation")
-
-    def __init__(self, capacity: int, obs_shape, act_dim: int, obs_dtype):
-        self.capacity, self.pos, self.size = int(capacity), 0, 0
-        self.obs = np.zeros((self.capacity, *obs_shape), dtype=obs_dtype)
-        self.next_obs = np.zeros((self.capacity, *obs_shape), dtype=obs_dtype)
-        self.actions = np.zeros((self.capacity, act_dim), dtype=np.float32)
-        self.cols = {k: np.zeros(self.capacity, dtype=np.float32) for k in self.COLUMNS}
-
-    def add(self, obs, actions, next_obs, **cols) -> None:
-        idx = (self.pos + np.arange(len(obs))) % self.capacity
-        self.obs[idx], self.next_obs[idx], self.actions[idx] = obs, next_obs, actions
-        for k, v in cols.items():
-            self.cols[k][idx] = v
-        self.pos = int((self.pos + len(obs)) % self.capacity)
-        self.size = min(self.size + len(obs), self.capacity)
-
-    def sample(self, rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
-        idx = rng.integers(0, self.size, size=n)
-        out = {k: v[idx] for k, v in self.cols.items()}
-        out.update(obs=self.obs[idx], next_obs=self.next_obs[idx], actions=self.actions[idx])
-        return out
-
-    def state_dict(self) -> dict:
-        """For a checkpoint: the filled rows only (the ring fills 0..size-1 before it wraps)."""
-        n = self.size
-        return {"capacity": self.capacity, "pos": self.pos, "size": n, "obs": self.obs[:n],
-                "next_obs": self.next_obs[:n], "actions": self.actions[:n],
-                "cols": {k: v[:n] for k, v in self.cols.items()}}
-
-    def load_state_dict(self, d: dict) -> None:
-        if d["capacity"] != self.capacity or d["obs"].shape[1:] != self.obs.shape[1:]:
-            raise ValueError("the checkpoint's replay buffer has another shape")
-        n = d["size"]
-        self.obs[:n], self.next_obs[:n], self.actions[:n] = d["obs"], d["next_obs"], d["actions"]
-        for k, v in d["cols"].items():
-            self.cols[k][:n] = v
-        self.pos, self.size = d["pos"], n
-
-
-def resume_refusal(ck: dict, args: Args) -> str:
-    """Why a checkpoint cannot be continued with these arguments ("" when it can)."""
-    if ck.get("version") != CHECKPOINT_VERSION:
-        return "was written by another version of algorithms/sac.py; rerun with --fresh to start over"
-    changed = [k for k, v in asdict(args).items() if k not in RESUME_MAY_DIFFER and ck["args"].get(k) != v]
-    if changed:
-        return ("was written with other arguments (" + ", ".join("--" + k.replace("_", "-") for k in changed)
-                + "); rerun with the same ones, or with --fresh to start over")
-    return ""
-
-
 def grad_norm(module: nn.Module) -> torch.Tensor:
     """The total L2 norm of a module's gradients (for the non-finite guard; nothing is clipped)."""
     return torch.nn.utils.get_total_norm([p.grad for p in module.parameters() if p.grad is not None])
-
-
-def predicate_alpha(envs) -> np.ndarray:
-    """The predicate weights alpha the training envs use (empty when the task has no predicates)."""
-    env = envs.envs[0]
-    return np.asarray(env.alpha) if isinstance(env, PredicateWrapper) else np.zeros(0)
 
 
 # =============================================================================================
 # Training
 # =============================================================================================
 
+class Temperature(nn.Module):
+    """SAC's temperature alpha as log(alpha), tuned (l.14) unless ``--no-autotune``."""
+
+    def __init__(self, alpha_init: float, tuned: bool):
+        super().__init__()
+        self.log_alpha = nn.Parameter(torch.full((1,), math.log(alpha_init)), requires_grad=tuned)
+
+    @property
+    def alpha(self) -> float:
+        return float(self.log_alpha.detach().exp())
+
+
 def train(args: Args, task) -> dict:
-    # ---- plumbing: seeds, envs, run folder ---------------------------------------------------
-    rng = seed_everything(args.seed)
+    # ---- not in the pseudocode: seeds, envs --------------------------------------------------
+    rng = seed_everything(args.seed)                                 # replay sampling draws
     device = torch.device(args.device)
     envs = make_vector_env(task, args.num_envs, args.seed, train=True, alpha=args.alpha_v)
     obs_space, act_space = envs.single_observation_space, envs.single_action_space
     n_envs = args.num_envs
     obs_dim, act_dim = int(np.prod(obs_space.shape)), int(np.prod(act_space.shape))
 
-    # ---- make networks (Sec. IV-D) ------------------------------------------------------------
+    # ---- the networks of Sec. IV-D, the replay D, the hook -----------------------------------------
     actor = Actor(obs_space, act_space, task.network).to(device)
     qf = TwinQ(obs_dim, act_dim).to(device)                         # Q1, Q2
     qf_target = TwinQ(obs_dim, act_dim).to(device)                  # Q1', Q2'
@@ -361,14 +259,13 @@ def train(args: Args, task) -> dict:
     q_optim = torch.optim.Adam(qf.parameters(), lr=args.lr, fused=True)        # fused: one kernel, same rule
     actor_optim = torch.optim.Adam(actor.parameters(), lr=args.lr, fused=True)
     target_entropy = -float(act_dim)                                # Sec. IV-D: auto-tuned alpha
-    log_alpha = torch.full((1,), math.log(args.alpha_init), device=device, requires_grad=args.autotune)
-    alpha_optim = torch.optim.Adam([log_alpha], lr=args.lr, foreach=True) if args.autotune else None
-    alpha = float(log_alpha.detach().exp())
-
-    rb = ReplayBuffer(min(args.buffer_size, args.total_steps + n_envs), obs_space.shape, act_dim,
-                      obs_space.dtype)
+    temp = Temperature(args.alpha_init, args.autotune).to(device)
+    alpha_optim = torch.optim.Adam([temp.log_alpha], lr=args.lr, foreach=True) if args.autotune else None
+    alpha = temp.alpha
     # the hook exists only when the prior is on, so that h-sac --beta0 0 runs SAC's exact operations
     hook = PriorHook(args, obs_space, act_space, args.device) if args.beta0 > 0 else None
+    rb = ReplayBuffer(args.buffer_size, n_envs, obs_space, act_space,
+                      extras=("reward", "phi_s", "phi_next", "violation") if hook is not None else ())
 
     def to_t(x) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x), dtype=torch.float32, device=device)
@@ -378,97 +275,29 @@ def train(args: Args, task) -> dict:
         with torch.no_grad():
             return actor.mean_action(to_t(obs_np).reshape(len(obs_np), -1)).cpu().numpy()
 
-    run = Run(args, task, metrics=METRICS)
-    # ---- plumbing: the audit trail of Sec. III-D (decisions of the SIR draw, shaped rewards) ----
-    alpha_pred = predicate_alpha(envs)
-    audit = AuditLog(run.dir, args.total_steps, hook.prior if hook is not None else None,
-                     action_names=[f"candidate {k} of {args.num_candidates}" for k in range(args.num_candidates)],
-                     predicate_names=task.predicate_names, alpha=alpha_pred, gamma=args.gamma, lam=args.lam,
-                     max_records=args.audit_records, resume=run.resuming,
-                     enabled=args.audit and (hook is not None or (args.lam != 0 and alpha_pred.size > 0)))
-
-    def checkpoint_state(step: int, next_checkpoint: int) -> dict:
-        """Everything the loop needs to continue from the top of its next iteration."""
-        return {"version": CHECKPOINT_VERSION, "args": asdict(args), "step": step,
-                "next_checkpoint": next_checkpoint, "actor": actor.state_dict(), "qf": qf.state_dict(),
-                "qf_target": qf_target.state_dict(), "q_optim": q_optim.state_dict(),
-                "actor_optim": actor_optim.state_dict(), "log_alpha": log_alpha.detach().clone(),
-                "alpha_optim": alpha_optim.state_dict() if alpha_optim is not None else None,
-                "replay": rb.state_dict(), "hook": hook.state_dict() if hook is not None else None,
-                "rng": rng_state(), "np_rng": rng.bit_generator.state, "envs": env_state(envs),
-                "obs": obs, "phi_s": phi_s, "psi_s": psi_s, "stats": stats, "sir_kl": sir_kl,
-                "run": run.state_dict(), "audit": audit.state_dict()}
-
-    def check_weights(step: int) -> None:
-        check_parameters(actor, step, "actor parameter")
-        check_parameters(qf, step, "critic parameter")
-        check_finite("log_alpha", log_alpha, step)
-
-    run.start()
-    obs, info = envs.reset(seed=args.seed)
-    phi_s = vector_phi(info, n_envs)                                 # Phi(s) of the current obs
-    psi_s = info.get("psi")                                          # psi_j(s), for the reward audit
+    # not in the pseudocode: run folder, evaluation, checkpoints, the non-finite guard, the audit trail
+    keeper = Keeper(args, task, envs, {"actor": actor, "critic": qf, "target_critic": qf_target,
+                                       "temperature": temp, "q_optim": q_optim, "actor_optim": actor_optim,
+                                       "alpha_optim": alpha_optim, "replay": rb, "hook": hook},
+                    METRICS, rngs={"replay": rng}, hook=hook, candidates=args.num_candidates)
     global_step, stats, sir_kl = 0, {}, float("nan")
-    next_checkpoint = args.checkpoint_every
-
-    if run.resuming:
-        # ---- plumbing: continue from checkpoint.pt (not in the pseudocode) -----------------------
-        ck = load_checkpoint(run.dir, args.device)
-        refuse = resume_refusal(ck, args)
-        if refuse:
-            print(f"run.py: error: {run.dir}/checkpoint.pt {refuse}", file=sys.stderr)
-            sys.exit(2)
-        global_step, next_checkpoint = ck["step"], ck["next_checkpoint"]
-        actor.load_state_dict(ck["actor"])
-        qf.load_state_dict(ck["qf"])
-        qf_target.load_state_dict(ck["qf_target"])
-        q_optim.load_state_dict(ck["q_optim"])
-        actor_optim.load_state_dict(ck["actor_optim"])
-        with torch.no_grad():
-            log_alpha.copy_(ck["log_alpha"])                        # in place: alpha_optim holds this tensor
-        if alpha_optim is not None:
-            alpha_optim.load_state_dict(ck["alpha_optim"])
-        alpha = float(log_alpha.detach().exp())
-        rb.load_state_dict(ck["replay"])
-        if hook is not None:
-            hook.load_state_dict(ck["hook"])
-        set_rng_state(ck["rng"])
-        rng.bit_generator.state = ck["np_rng"]
-        stats, sir_kl = ck["stats"], ck["sir_kl"]
-        run_state = ck["run"]
-        if set_env_state(envs, ck["envs"]):
-            obs, phi_s, psi_s = ck["obs"], ck["phi_s"], ck["psi_s"]
-        else:
-            # envs that cannot be restored (Box2D) start new episodes; the cut ones are not logged
-            envs.action_space.seed(args.seed + global_step)
-            obs, info = envs.reset(seed=args.seed + global_step)
-            phi_s, psi_s = vector_phi(info, n_envs), info.get("psi")
-            run_state = {**run_state, "ep_ret": None, "ep_len": None}
-            print(f"note: the envs of {task.name} cannot be restored; resuming at step {global_step} with"
-                  " fresh episodes (not bit for bit)", file=sys.stderr)
-        run.load_state_dict(run_state, global_step)
-        audit.load_state_dict(ck["audit"])
-    else:
-        run.maybe_evaluate(0, policy, beta_schedule(args.beta0, 0, args.total_steps, args.beta_anneal))
-
-    flag = SignalFlag()                                              # SIGTERM/SIGINT -> checkpoint, stop
+    keeper.run.start()
     try:
-        # l.1: one iteration per vector-env step until the budget is spent (or early stopping fires)
-        while global_step < args.total_steps and not run.should_stop:
-            # ---- plumbing: checkpoint on schedule or on SIGTERM/SIGINT (not in the pseudocode) ----
-            if flag.requested or (args.checkpoint_every > 0 and global_step >= next_checkpoint):
-                while args.checkpoint_every > 0 and next_checkpoint <= global_step:
-                    next_checkpoint += args.checkpoint_every
-                check_weights(global_step)
-                save_checkpoint(run.dir, checkpoint_state(global_step, next_checkpoint))
-                if flag.requested:
-                    name = signal.Signals(flag.signum).name
-                    print(f"{name} at step {global_step}: checkpoint saved in {run.dir}; run the same"
-                          " command again to resume", file=sys.stderr)
-                    audit.close()
-                    envs.close()
-                    sys.exit(128 + flag.signum)
+        if keeper.resuming:                                          # not in the pseudocode: continue
+            state = keeper.resume()
+            obs, info, phi_s, global_step, stats, sir_kl = (state[k] for k in ("obs", "info", "phi_s", "step",
+                                                                               "stats", "sir_kl"))
+            alpha = temp.alpha
+        else:
+            obs, info = envs.reset(seed=args.seed)
+            phi_s = vector_phi(info, n_envs)                         # Phi(s) of the current obs
+            keeper.maybe_evaluate(0, policy, beta_schedule(args.beta0, 0, args.total_steps, args.beta_anneal))
+        psi_s = info.get("psi")                                      # psi_j(s), for the reward audit
 
+        # l.1: one iteration per vector-env step until the budget is spent (or early stopping fires)
+        while global_step < args.total_steps and not keeper.should_stop:
+            # not in the pseudocode: a checkpoint when due or on SIGTERM/SIGINT (then stop)
+            keeper.maybe_save(global_step, obs=obs, info=info, phi_s=phi_s, stats=stats, sir_kl=sir_kl)
             # beta_t of the decision that takes the run to agent step global_step + n_envs (0 at the budget's end)
             beta_t = beta_schedule(args.beta0, global_step + n_envs, args.total_steps, args.beta_anneal)
 
@@ -487,79 +316,69 @@ def train(args: Args, task) -> dict:
                         cand, _ = actor.sample(obs_t, args.num_candidates)                  # [B, K, D]
                         # l.5: HP(s, a_k); danda from the critics, sama/dana/bheda from the memory
                         adv = candidate_advantage(*qf(obs_t, cand))
-                        hp, h_hat = hook.scores(obs, adv.cpu().numpy(), None, phi_s,
-                                                candidates=cand.cpu().numpy())
+                        hp, h_hat = hook.scores(obs, adv.cpu().numpy(), None, phi_s, candidates=cand.cpu().numpy())
                         # l.6: SIR -- pick a_k with probability softmax(beta_t * HP)
-                        chosen, _, idx = sir_select(cand, hp.to(device), beta_t)
-                        actions = chosen.cpu().numpy()
-                        sir_kl = float(kl_biased_vs_base(torch.zeros_like(hp), beta_t * hp))
-                        # not in the pseudocode: audit the pick of sub-env 0 against the uniform base
-                        if audit.decision_due(global_step):
-                            audit.decision(global_step, int(hook.memory.codes(obs[:1])[0]), int(idx[0]),
-                                           torch.zeros(args.num_candidates), h_hat[0].cpu(), beta_t, branch="sir")
+                        chosen, idx, kl = sir_select(cand, hp.to(device), beta_t)
+                        actions, sir_kl = chosen.cpu().numpy(), float(kl)
+                        keeper.audit.decision(global_step, obs, idx, None, h_hat, beta_t, branch="sir")   # Sec. III-D
 
             # l.7: act
             next_obs, rewards, terminated, truncated, info = envs.step(actions)
             step_t, global_step = global_step, global_step + n_envs
-            run.track(rewards, terminated, truncated, global_step)
+            keeper.track(rewards, terminated, truncated, global_step)
             done = np.logical_or(terminated, truncated)
 
             # l.8: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s))  (Alg. 1 l.8)
-            phi_next = next_potential(info, terminated, truncated)      # 0 on termination (DESIGN §2)
+            phi_next = next_potential(info, terminated, truncated)      # 0 on termination (docs/design.md §2)
             r_shaped = shaped_reward(rewards, phi_s, phi_next, args.gamma, args.lam)
-            # not in the pseudocode: audit sub-env 0's shaped reward, predicate by predicate
-            if audit.reward_due(step_t):
-                psi_next = final_info_field(info, "psi", done)          # the real final obs' psi
-                audit.reward(step_t, rewards[0], r_shaped[0], psi_s[0], psi_next[0], terminated[0],
-                             task.predicate_names)
+            keeper.audit.reward(step_t, rewards, r_shaped, psi_s, info, terminated, truncated)     # Sec. III-D
 
             # l.9: store (s, a, r', s'_real, terminated); s'_real is the final obs where an episode ended
-            rb.add(obs, actions, real_next_obs(next_obs, info, done), reward=r_shaped, terminated=terminated,
-                   env_reward=rewards, phi_s=phi_s, phi_next=phi_next,
-                   violation=final_info_field(info, "violation", done))
-            obs, phi_s = next_obs, vector_phi(info, n_envs)             # SAME_STEP autoreset: next episode's
-            psi_s = info.get("psi")
+            extras = {}
+            if hook is not None:
+                extras = dict(reward=rewards, phi_s=phi_s, phi_next=phi_next,
+                              violation=final_info_field(info, "violation", done))
+            rb.add(obs, actions, r_shaped, terminated, truncated, real_next_obs(next_obs, info, done), **extras)
+            obs, phi_s, psi_s = next_obs, vector_phi(info, n_envs), info.get("psi")
 
             # ---- learn (l.10-16) ------------------------------------------------------------------
-            if global_step >= args.learning_starts and rb.size >= args.batch_size:
+            if global_step >= args.learning_starts and len(rb) >= args.batch_size and len(rb) > n_envs:
                 for _ in range(args.updates_per_step):
-                    b = rb.sample(rng, args.batch_size)
-                    b_obs, b_next = to_t(b["obs"]).reshape(args.batch_size, -1), to_t(b["next_obs"]).reshape(args.batch_size, -1)
-                    b_act = to_t(b["actions"])
+                    b = rb.sample(args.batch_size, rng)
+                    b_obs, b_next = to_t(b.obs).reshape(args.batch_size, -1), to_t(b.next_obs).reshape(args.batch_size, -1)
+                    b_act = to_t(b.actions)
                     with torch.no_grad():
                         # l.10: a' ~ pi_theta(.|s')
                         next_a, next_logp = actor.sample(b_next, 1)
                         tq1, tq2 = qf_target(b_next, next_a[:, 0])
                         # l.11: soft TD target on r', cut only by termination
-                        y = soft_td_target(to_t(b["reward"]), to_t(b["terminated"]), tq1, tq2, next_logp[:, 0],
-                                           alpha, args.gamma)
+                        y = soft_td_target(to_t(b.rewards), to_t(b.terminated), tq1, tq2, next_logp[:, 0], alpha,
+                                           args.gamma)
                     # l.12: critic regression
                     q1, q2 = qf(b_obs, b_act)
                     qf_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
-                    check_finite("critic loss", qf_loss, global_step)              # not in l.12: guard
                     q_optim.zero_grad()
                     qf_loss.backward()
-                    check_finite("critic gradient norm", grad_norm(qf), global_step)
+                    keeper.check(global_step, critic_loss=qf_loss, critic_gradient_norm=grad_norm(qf))   # the guard
                     q_optim.step()
 
                     # l.13: actor -- maximise min Q - alpha log pi (reparameterised)
                     pi_a, logp = actor.sample(b_obs, 1)
                     pi_a, logp = pi_a[:, 0], logp[:, 0]
                     actor_loss = (alpha * logp - qf(b_obs, pi_a).min(dim=0).values).mean()
-                    check_finite("actor loss", actor_loss, global_step)
                     actor_optim.zero_grad()
                     actor_loss.backward()
-                    check_finite("actor gradient norm", grad_norm(actor), global_step)
+                    keeper.check(global_step, actor_loss=actor_loss, actor_gradient_norm=grad_norm(actor))
                     actor_optim.step()
 
                     # l.14: temperature towards entropy -action_dim
                     if args.autotune:
-                        alpha_loss = -(log_alpha * (logp.detach() + target_entropy)).mean()
-                        check_finite("temperature loss", alpha_loss, global_step)
+                        alpha_loss = -(temp.log_alpha * (logp.detach() + target_entropy)).mean()
+                        keeper.check(global_step, temperature_loss=alpha_loss)
                         alpha_optim.zero_grad()
                         alpha_loss.backward()
                         alpha_optim.step()
-                        alpha = float(log_alpha.detach().exp())
+                        alpha = temp.alpha
 
                     # l.15: Polyak averaging of the target critics
                     with torch.no_grad():
@@ -569,34 +388,20 @@ def train(args: Args, task) -> dict:
                     # bheda's next-state spread is the twin target critics' variance (Q1' - Q2')^2 / 4
                     if hook is not None:
                         delta = (0.5 * (q1 + q2) - y).detach().cpu().numpy()
-                        hook.observe(b["obs"], b["actions"], delta, b["env_reward"], b["phi_s"], b["phi_next"],
-                                     b["violation"] > 0.5, next_qvar=((tq1 - tq2) ** 2 / 4.0).cpu().numpy())
+                        hook.observe(b.obs, b.actions, delta, b.extras["reward"], b.extras["phi_s"], b.extras["phi_next"],
+                                     b.extras["violation"] > 0.5, next_qvar=((tq1 - tq2) ** 2 / 4.0).cpu().numpy())
                     stats = {"qf_loss": qf_loss.item(), "actor_loss": actor_loss.item(), "alpha": alpha,
                              "entropy": float(-logp.detach().mean()), "q_mean": float(q1.detach().mean())}
 
-            # ---- plumbing: logs, evaluation, early stopping -----------------------------------------
+            # ---- not in the pseudocode: logs, evaluation, early stopping -------------------------------
             if stats and global_step % args.log_every < n_envs:
-                run.log(global_step, beta_t=beta_t, sir_kl=sir_kl, **stats)
-            if run.eval_due(global_step):
-                check_weights(global_step)                              # not in the pseudocode: guard
-            run.maybe_evaluate(global_step, policy, beta_t)
-        check_weights(global_step)                                      # the final policy's, too
-    except NonFiniteError as exc:
-        # not in the pseudocode: stop, mark the folder failed, keep the last good checkpoint
-        audit.close()
-        envs.close()
-        summary = run.finish(global_step, status="failed", reason=str(exc))
-        summary["run_dir"] = str(run.dir)
-        kept = "the last good checkpoint is kept" if (run.dir / CHECKPOINT_FILE).exists() else "no checkpoint yet"
-        print(f"error: {exc}; the run stopped and {run.dir}/summary.json says 'failed' ({kept})", file=sys.stderr)
-        return summary
+                keeper.log(global_step, beta_t=beta_t, sir_kl=sir_kl, **stats)
+            keeper.maybe_evaluate(global_step, policy, beta_t)
+        summary = keeper.finish(global_step, policy, beta_schedule(args.beta0, global_step, args.total_steps,
+                                                                   args.beta_anneal))
+    except NonFiniteError as exc:                                    # not in the pseudocode: mark the run failed
+        summary = keeper.fail(exc, global_step)
     finally:
-        flag.restore()
-
-    # not in the pseudocode: one last evaluation at the budget, so the final score is the final policy's
-    run.final_evaluate(global_step, policy, beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal))
-    audit.close()
-    envs.close()
-    summary = run.finish(global_step)
-    summary["run_dir"] = str(run.dir)
+        keeper.close()
+        envs.close()
     return summary

@@ -85,7 +85,8 @@ def test_sigkill_then_resume_equals_the_uninterrupted_run(tmp_path, reference):
     proc.wait()
     assert not (folder(tmp_path) / "summary.json").exists()          # it really was cut short
     saved = load_checkpoint(folder(tmp_path))
-    assert saved["step"] == 150 and saved["replay"]["size"] == 100 and saved["replay"]["pos"] == 50
+    replay = saved["parts"]["replay"]                                # 150 steps in a ring of 100 rows
+    assert saved["step"] == 150 and replay["full"] and replay["pos"] == 50 and len(replay["fields"]["obs"]) == 100
     assert saved["envs"] is not None                                 # Pendulum's envs restore exactly
 
     assert run_py.main([*SMALL, "--out", str(tmp_path)]) == 0        # the same command resumes
@@ -117,10 +118,25 @@ def test_sigterm_checkpoints_exits_143_and_resumes_exactly(tmp_path, reference, 
     same_run(reference, folder(tmp_path))
 
 
-def test_a_checkpoint_of_another_version_is_refused():
-    assert "another version" in sac.resume_refusal({"version": sac.CHECKPOINT_VERSION + 1}, sac.Args())
-    assert sac.resume_refusal({"version": sac.CHECKPOINT_VERSION, "args": {}}, sac.Args()).startswith(
-        "was written with other arguments")
+def test_a_checkpoint_of_another_version_is_refused(tmp_path, reference, capsys):
+    """A checkpoint.pt from another version of the code (format differs) or that cannot be read: one
+    line naming the file and --fresh, exit 2, and the folder is left as it is."""
+    proc = start(tmp_path)
+    ckpt = folder(tmp_path) / CHECKPOINT_FILE
+    wait_for_checkpoint(proc, ckpt)
+    proc.kill()
+    proc.wait()
+    saved = load_checkpoint(folder(tmp_path))
+    torch.save({**saved, "format": -1}, ckpt)
+    with pytest.raises(SystemExit) as exc:
+        run_py.main([*SMALL, "--out", str(tmp_path)])
+    assert exc.value.code == 2 and "another version of this code" in capsys.readouterr().err
+    ckpt.write_bytes(b"not a checkpoint")
+    with pytest.raises(SystemExit) as exc:
+        run_py.main([*SMALL, "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "cannot be read" in err and "--fresh" in err
+    assert ckpt.read_bytes() == b"not a checkpoint"
 
 
 # ---- the audit trail draws nothing and changes nothing ----------------------------------------------
@@ -154,8 +170,8 @@ def test_a_nan_stops_the_run_marks_it_failed_and_keeps_the_checkpoint(tmp_path, 
     assert summary["status"] == "failed" and summary["reason"] == "non-finite critic loss at step 199"
     kept = load_checkpoint(folder(tmp_path, "sac"))                  # the last good checkpoint
     assert kept["step"] == 100
-    assert all(torch.isfinite(v).all() for v in kept["actor"].values())
-    assert all(torch.isfinite(v).all() for v in kept["qf"].values())
+    assert all(torch.isfinite(v).all() for v in kept["parts"]["actor"].values())
+    assert all(torch.isfinite(v).all() for v in kept["parts"]["critic"].values())
 
 
 def test_grad_norm_reads_the_gradients_without_changing_them():
@@ -176,7 +192,8 @@ def test_an_unusable_out_exits_2_before_training(tmp_path, capsys, monkeypatch):
         run_py.main([*SMALL, "--out", str(blocker / "runs")])
     assert exc.value.code == 2 and "--out: cannot write" in capsys.readouterr().err
 
-    monkeypatch.setattr(sac, "disk_bytes_needed", lambda *a: 2 ** 62)
+    from runkeeper import keeper as keeper_mod
+    monkeypatch.setattr(keeper_mod, "part_bytes", lambda *a: 2 ** 62)
     with pytest.raises(SystemExit) as exc:
         run_py.main([*SMALL, "--out", str(tmp_path / "runs")])
     assert exc.value.code == 2 and "MiB free" in capsys.readouterr().err
@@ -184,15 +201,16 @@ def test_an_unusable_out_exits_2_before_training(tmp_path, capsys, monkeypatch):
 
 
 def test_disk_estimate_covers_two_checkpoints_of_the_full_replay():
+    """BipedalWalker-v3's sizes: 1e6 transitions of 24 floats, 4 action floats and 26 bytes of fields
+    (with the HP extras), the replay charged in full for a 3M-step run."""
     from gymnasium import spaces
-    obs_space = spaces.Box(-1, 1, (24,), np.float32)                 # BipedalWalker-v3's sizes
-    act_space = spaces.Box(-1, 1, (4,), np.float32)
-    args = sac.Args(total_steps=3_000_000, beta0=0.6, checkpoint_every=100_000)
-    replay = 1_000_000 * (2 * 24 * 4 + 4 * 4 + 4 * 6)
-    need = sac.disk_bytes_needed(args, obs_space, act_space, "mlp")
-    assert 2 * replay < need < 2 * replay + 2 ** 28
-    args.checkpoint_every = 0
-    assert sac.disk_bytes_needed(args, obs_space, act_space, "mlp") < 2 ** 25
+    from runkeeper.keeper import part_bytes
+    from runkeeper.replay import ReplayBuffer
+    rb = ReplayBuffer(1_000_000, 1, spaces.Box(-1, 1, (24,), np.float32), spaces.Box(-1, 1, (4,), np.float32),
+                      extras=("reward", "phi_s", "phi_next", "violation"))
+    replay = 1_000_000 * (24 * 4 + 4 * 4 + 4 + 1 + 1 + 16)
+    assert replay <= part_bytes(rb, 3_000_000) < replay + 2 ** 20
+    assert part_bytes(rb, 1_000) < 2 ** 18                           # a short run: the rows it can fill
 
 
 # ---- --explain on a real H-SAC run with shaping ------------------------------------------------------
@@ -234,7 +252,7 @@ def test_explain_on_a_real_hsac_run_and_a_box2d_resume(tmp_path, capsys):
     # (simulated interruption: the finished run's summary.json is removed; its last checkpoint is at 150)
     (run_dir / "summary.json").unlink()
     assert run_py.main(argv) == 0
-    assert "cannot be restored; resuming at step 150" in capsys.readouterr().err
+    assert "cannot be saved; resuming at step 150 with freshly reset episodes" in capsys.readouterr().err
     steps = [int(r[0]) for r in table(run_dir / "evals.csv", "wall_s")[1:]]
     assert steps == [0, 150, 300]                                    # no duplicated, no missing rows
     _, again = read_audit(run_dir)
