@@ -17,14 +17,10 @@ from typing import NoReturn
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")   # one thread unless --threads says otherwise
 
+from hp_hr.variants import VARIANTS  # noqa: E402
+
 # algorithm name -> the module that implements it (H-variants share their base file)
-ALGOS = {
-    "dqn": "algorithms.dqn", "h-dqn": "algorithms.dqn",
-    "a2c": "algorithms.a2c", "h-a2c": "algorithms.a2c",
-    "ppo": "algorithms.ppo", "h-ppo": "algorithms.ppo", "pbrs-ppo": "algorithms.ppo",
-    "rnd-ppo": "algorithms.rnd_ppo",
-    "sac": "algorithms.sac", "h-sac": "algorithms.sac",
-}
+ALGOS = {name: v.module for name, v in VARIANTS.items()}
 
 
 def usage_exit(message: str) -> NoReturn:

@@ -12,7 +12,8 @@
         Alg. 2 l.9   L_V  = E[(V(s) - G)^2]
         Alg. 2 l.10  one Adam step on L_pi + 0.5 L_V - 0.01 H(pi_theta), grad-norm clipped to 0.5
 
-Line numbers of Alg. 2 count its Input line as l.1 and skip its comment line (docs/design.md §3).
+Line numbers of Alg. 2 count its Input line as l.1 and skip its comment line (README, "Deviations
+and readings": Alg. 1 / Alg. 2 line numbers).
 
 Hyperparameters of Sec. IV-D: 8 envs, T = 5, Adam lr 1e-3, gamma 0.99, GAE 0.95, value coef 0.5,
 entropy coef 0.01, grad clip 0.5.  Readings (README, "Deviations and readings"): one optimiser for

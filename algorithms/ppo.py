@@ -18,7 +18,8 @@ This file is Alg. 2 with PPO's update in place of A2C's (Schulman et al. 2017):
             Alg. 2 l.9   clipped value loss (V - G)^2; entropy bonus
             Alg. 2 l.10  one Adam step on the sum, global grad-norm clipped to 0.5
 
-Line numbers of Alg. 2 count its Input line as l.1 and skip its comment line (docs/design.md §3).
+Line numbers of Alg. 2 count its Input line as l.1 and skip its comment line (README, "Deviations
+and readings": Alg. 1 / Alg. 2 line numbers).
 
 Readings (README, "Deviations and readings"): "2048 steps per update" with 16 envs is 2048
 transitions in total, T = 128 per env, 32 minibatches of 64; advantages are normalised per minibatch;

@@ -325,6 +325,7 @@ def train(args: Args, task) -> dict:
             # l.7: act
             next_obs, rewards, terminated, truncated, info = envs.step(actions)
             step_t, global_step = global_step, global_step + n_envs
+            keeper.check(global_step, observation=next_obs, reward=rewards)    # not in the pseudocode: the guard
             keeper.track(rewards, terminated, truncated, global_step)
             done = np.logical_or(terminated, truncated)
 

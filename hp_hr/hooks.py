@@ -14,7 +14,6 @@ H-variant with beta0 = lambda = 0 execute the same operations and draw the same 
 from __future__ import annotations
 
 import numpy as np
-import torch
 from gymnasium import spaces
 
 from hp_hr.memory import HashedMemory
@@ -71,6 +70,10 @@ class PriorHook:
         """Feed the memory with transitions and the TD errors the learner computed for them."""
         self.memory.update(obs, actions, delta, progress_signal(reward, phi_s, phi_next),
                            np.asarray(violation, dtype=np.float64), next_qvar)
+
+    def checkpoint_bytes(self, total_steps: int = 0) -> int:
+        """What the hook takes in a checkpoint: the hashed memory's table and projection."""
+        return self.memory.nbytes
 
     def state_dict(self) -> dict:
         return {"prior": self.prior.state_dict(), "memory": self.memory.state_dict()}

@@ -32,7 +32,8 @@ def epsilon_schedule(t: float, start: float = 1.0, end: float = 0.05, duration: 
 def tau_schedule(t: float, total: float, start: float = 1.0, end: float = 0.5) -> float:
     """Boltzmann temperature of Alg. 1's exploratory branch: 1.0 -> 0.5 (Sec. IV-D) over the budget.
 
-    The paper gives the end points only; we anneal over the whole budget (README, deviations).
+    The paper gives the end points only; we anneal over the whole budget (README, "Deviations and
+    readings": Sec. IV-D, Boltzmann tau 1.0 → 0.5).
     """
     return linear(start, end, t, total)
 

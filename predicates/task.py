@@ -11,9 +11,10 @@ from typing import Callable, Sequence
 import gymnasium as gym
 
 from hp_hr.potential import NoPredicates, PredicateSet, PredicateWrapper
+from hp_hr.variants import acting_in
 
-DISCRETE_ALGOS = ("dqn", "h-dqn", "a2c", "h-a2c", "ppo", "h-ppo", "pbrs-ppo", "rnd-ppo")
-CONTINUOUS_ALGOS = ("sac", "h-sac", "a2c", "h-a2c", "ppo", "h-ppo", "pbrs-ppo", "rnd-ppo")
+DISCRETE_ALGOS = acting_in("discrete")          # from the one registry of names, hp_hr/variants.py
+CONTINUOUS_ALGOS = acting_in("continuous")
 
 
 @dataclass(frozen=True)

@@ -10,13 +10,13 @@ protocol of Sec. IV-I / Table 1 and the ablations of Sec. IV-G and Sec. VIII-A.
 
 Every run is its own process, ``python run.py --algo A --env T --seed S --out OUT [--tag X]
 [flags] --quiet``, started by a pool of ``--workers`` threads (local backend) or as a Ray task
-with one CPU (``--backend ray``; one GPU too when the flags say ``--device cuda``).  ``hp_hr``
+with one CPU (``--backend ray``; one GPU too when the flags say ``--device cuda``).  ``protocol``
 imports no algorithm: the runs reach them through run.py.
 
 Resuming: a run whose ``summary.json`` exists and whose ``config.json`` holds the same values for
 every flag the grid passes (algo, env, seed, tag and the pass-through flags) is skipped; a folder
 without ``summary.json`` (killed, crashed) is run again: run.py continues it from its checkpoint
-if it left one (runkeeper/checkpoint.py), otherwise from scratch; a finished run whose configuration
+if it left one (runkeeper/keeper.py), otherwise from scratch; a finished run whose configuration
 differs from the grid's is run again with ``--fresh``.
 Jobs that map to the same folder are run once.  A crashing run is reported with the tail of its
 stderr and the others go on; the exit status is 1 if any run failed.
@@ -46,6 +46,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from hp_hr.variants import SECONDARY
 from runkeeper.cli import UsageError
 from runkeeper.files import write_json_atomic
 from runkeeper.runlog import git_commit, run_dir, versions
@@ -70,7 +71,6 @@ QUICK_TASKS = {
     "MiniGrid-DoorKey-5x5": {"pairs": (("ppo", "h-ppo"),), "flags": ("--total-steps", "50000", "--eval-every",
                                                                      "5000", "--eval-episodes", "5")},
 }
-SECONDARY = ("pbrs-ppo", "rnd-ppo")             # Sec. V-B: the secondary baselines, where PPO runs
 
 # --protocol small: the reduced-budget replication that fits a CPU (README, "Results"): the paper's
 # ten seeds, evaluations every 5% of the budget; "also" are the extra columns (pbrs-ppo = HR only,

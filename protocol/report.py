@@ -68,6 +68,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from hp_hr.variants import SECONDARY, base_of
 from protocol import endpoints as ep
 from protocol import stats as st
 from runkeeper.cli import UsageError
@@ -154,12 +155,7 @@ def _save_fig(fig, path: Path) -> None:
 def parent_of(method: str) -> str:
     """The baseline whose threshold a method is measured against: h-X and h-X+tag -> X,
     pbrs-ppo / rnd-ppo -> ppo, a base algorithm -> itself."""
-    algo = method.partition("+")[0]
-    if algo.startswith("h-"):
-        return algo[2:]
-    if algo in ("pbrs-ppo", "rnd-ppo"):
-        return "ppo"
-    return algo
+    return base_of(method.partition("+")[0])
 
 
 def kind_of(method: str) -> str | None:
@@ -171,7 +167,7 @@ def kind_of(method: str) -> str | None:
         return "ablation"
     if algo.startswith("h-"):
         return "pair"
-    if algo in ("pbrs-ppo", "rnd-ppo"):
+    if algo in SECONDARY:
         return algo
     return None
 

@@ -3,9 +3,10 @@
 * ``save_checkpoint`` writes ``checkpoint.pt`` atomically (a temporary file in the same folder,
   fsync, rename): the previous checkpoint stays valid until the new one is complete.
 * ``rng_state`` / ``set_rng_state`` capture python's, numpy's and torch's global generators.
-* ``env_state`` / ``set_env_state`` pickle the sub-envs of a vector env where they can be pickled
-  (classic control and Box2D-free tasks: exact resumption); an emulator that cannot be pickled
-  (ALE) is reset on resume instead, which the README states.
+* ``env_state`` / ``set_env_state`` pickle the sub-envs of a vector env where that restores them
+  exactly (classic control, MiniGrid, Sokoban: exact resumption); Box2D worlds and ALE emulators
+  pickle without error but do not come back as they were, so ``NOT_RESTORABLE`` refuses them and
+  procgen does not pickle at all: those envs are reset on resume instead, as the README states.
 * ``SignalFlag`` turns SIGTERM/SIGINT into a flag the training loop polls, so the loop can write a
   checkpoint and stop cleanly.
 * ``check_finite`` raises ``NonFiniteError`` naming the quantity and the step.

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 from hp_hr.potential import check_simplex
 from hp_hr.prior import prior_weights
+from hp_hr.variants import VARIANTS
 
 
 class UsageError(ValueError):
@@ -25,13 +26,8 @@ def arg(default, help: str, **kw):
 
 
 # The HP/HR strength each algorithm name implies (docs/design.md §1): H-variants switch both hooks on,
-# PBRS-PPO only the shaping, base algorithms and RND-PPO neither.
-HOOK_DEFAULTS = {
-    "dqn": (0.0, 0.0), "h-dqn": (0.6, 0.5),
-    "a2c": (0.0, 0.0), "h-a2c": (0.6, 0.5),
-    "ppo": (0.0, 0.0), "h-ppo": (0.6, 0.5), "pbrs-ppo": (0.0, 0.5), "rnd-ppo": (0.0, 0.0),
-    "sac": (0.0, 0.0), "h-sac": (0.6, 0.5),
-}
+# PBRS-PPO only the shaping, base algorithms and RND-PPO neither (the registry: hp_hr/variants.py).
+HOOK_DEFAULTS = {name: (v.beta0, v.lam) for name, v in VARIANTS.items()}
 
 
 @dataclass
@@ -85,7 +81,8 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
     """
     if args.algo not in task.algos:
         kind = task.action
-        need = {"sac": "continuous", "h-sac": "continuous", "dqn": "discrete", "h-dqn": "discrete"}.get(args.algo)
+        acts = VARIANTS[args.algo].actions if args.algo in VARIANTS else ()
+        need = acts[0] if len(acts) == 1 else None
         if need and need != kind:
             raise UsageError(f"--algo {args.algo}: needs {need} actions, but {task.name} has {kind} actions;"
                              f" choose one of {', '.join(task.algos)}")

@@ -141,3 +141,45 @@ def spy_on(monkeypatch, module, name):
 
     monkeypatch.setattr(module, name, spy)
     return calls
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers the algorithm tests share
+# ---------------------------------------------------------------------------------------------
+
+def train_cli(tmp_path, algo, env, *extra, seed=0):
+    """One run through run.py's main, as a user types it; returns the run folder."""
+    import run as entry
+    from runkeeper.runlog import run_dir
+    argv = ["--algo", algo, "--env", env, "--seed", str(seed), "--out", str(tmp_path), "--quiet", *extra]
+    assert entry.main(argv) == 0
+    return run_dir(tmp_path, env, algo, seed)
+
+
+def read_csv(path, drop=()):
+    """The rows of a run's CSV as dicts, without the columns in ``drop`` (e.g. the time columns)."""
+    import csv
+    with open(path) as fh:
+        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(fh)]
+
+
+def metric(rows, key):
+    """The non-empty values of one column, as floats."""
+    return [float(r[key]) for r in rows if r.get(key, "") != ""]
+
+
+def short_evaluate(self, policy):
+    """Smoke tests only (patched over ``Run.evaluate``): one evaluation episode cut at 20 steps
+    (Atari episodes run for minutes)."""
+    env = self.task.make_env(train=False, with_predicates=False)
+    obs, _ = env.reset(seed=0)
+    total = 0.0
+    for _ in range(20):
+        action = policy(obs[None])[0]
+        assert env.action_space.contains(action)
+        obs, r, term, trunc, _ = env.step(action)
+        total += float(r)
+        if term or trunc:
+            break
+    env.close()
+    return [total]

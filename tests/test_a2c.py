@@ -1,6 +1,5 @@
 """A2C / H-A2C (algorithms/a2c.py): the beta = lambda = 0 equivalence, determinism, the KL log, the
 HP memory being fed, learning on CartPole, CLI smoke on every task."""
-import csv
 from pathlib import Path
 
 import copy
@@ -9,30 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-import run as entry
 from algorithms import a2c
 from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
-                      p_last, spy_on)
+                      metric, p_last, read_csv, short_evaluate, spy_on, train_cli)
 from hp_hr.schedules import beta_schedule
-from runkeeper.runlog import run_dir
 from predicates.registry import all_tasks, get_task
 
 RUN = ["--total-steps", "400", "--eval-every", "100", "--eval-episodes", "2", "--no-early-stop"]
-
-
-def train_cli(tmp_path, algo, env, *extra, seed=0):
-    argv = ["--algo", algo, "--env", env, "--seed", str(seed), "--out", str(tmp_path), "--quiet", *extra]
-    assert entry.main(argv) == 0
-    return run_dir(tmp_path, env, algo, seed)
-
-
-def read_csv(path: Path, drop=()):
-    with open(path) as fh:
-        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(fh)]
-
-
-def metric(rows, key):
-    return [float(r[key]) for r in rows if r.get(key, "") != ""]
 
 
 def test_paper_hyperparameters_are_the_defaults():
@@ -170,22 +152,6 @@ def test_a2c_learns_cartpole(tmp_path):
     returns = metric(read_csv(d / "evals.csv"), "return_mean")
     assert returns[0] < 60
     assert max(returns) > 100, returns
-
-
-def short_evaluate(self, policy):
-    """Smoke tests only: one evaluation episode cut at 20 steps (Atari episodes run for minutes)."""
-    env = self.task.make_env(train=False, with_predicates=False)
-    obs, _ = env.reset(seed=0)
-    total = 0.0
-    for _ in range(20):
-        action = policy(obs[None])[0]
-        assert env.action_space.contains(action)
-        obs, r, term, trunc, _ = env.step(action)
-        total += float(r)
-        if term or trunc:
-            break
-    env.close()
-    return [total]
 
 
 @pytest.mark.parametrize("task_name", list(all_tasks()))

@@ -2,7 +2,6 @@
 the bit-for-bit equivalence of h-dqn with the hooks off, the audit identity, learning, CLI smoke."""
 from __future__ import annotations
 
-import csv
 import dataclasses
 from pathlib import Path
 
@@ -10,13 +9,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from gymnasium import spaces
 from scipy import stats
 
 import run as run_py
 from algorithms import dqn
 from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
-                      p_last, spy_on)
+                      p_last, read_csv)
 from hp_hr.schedules import beta_schedule
 from runkeeper.cli import resolve
 from predicates import registry
@@ -31,11 +29,6 @@ def make_args(algo: str, env: str, tmp_path: Path, **kw) -> dqn.Args:
     args = resolve(args, task)
     dqn.validate(args, task)
     return args, task
-
-
-def read_csv(path: Path, drop: tuple[str, ...] = ()) -> list[dict]:
-    with open(path) as fh:
-        return [{k: v for k, v in row.items() if k not in drop} for row in csv.DictReader(fh)]
 
 
 SMALL = dict(total_steps=600, eval_every=200, eval_episodes=2, learning_starts=100, buffer_size=2000,

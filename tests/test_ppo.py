@@ -1,6 +1,5 @@
 """PPO / H-PPO / PBRS-PPO (algorithms/ppo.py): the loss by hand, the biased sampling, danda's soft
 advantage, the beta = lambda = 0 equivalence, determinism, the KL log, shaping, learning, CLI smoke."""
-import csv
 from pathlib import Path
 
 import numpy as np
@@ -10,29 +9,12 @@ import torch
 import run as entry
 from algorithms import ppo
 from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
-                      p_last, spy_on)
+                      metric, p_last, read_csv, short_evaluate, spy_on, train_cli)
 from hp_hr.schedules import beta_schedule
 from hp_hr.subscores import soft_advantage
-from runkeeper.runlog import run_dir
 from predicates.registry import all_tasks, get_task
 
 TINY = ["--num-envs", "2", "--steps-per-update", "32", "--minibatch-size", "16", "--update-epochs", "2"]
-
-
-def train_cli(tmp_path, algo, env, *extra, seed=0):
-    argv = ["--algo", algo, "--env", env, "--seed", str(seed), "--out", str(tmp_path), "--quiet", *extra]
-    assert entry.main(argv) == 0
-    return run_dir(tmp_path, env, algo, seed)
-
-
-def read_csv(path: Path, drop=()):
-    with open(path) as fh:
-        rows = list(csv.DictReader(fh))
-    return [{k: v for k, v in r.items() if k not in drop} for r in rows]
-
-
-def metric(rows, key):
-    return [float(r[key]) for r in rows if r.get(key, "") != ""]
 
 
 # ---- the loss and its pieces, by hand ------------------------------------------------------------
@@ -229,22 +211,6 @@ def test_ppo_learns_cartpole(tmp_path):
 
 
 # ---- CLI smoke on every task ----------------------------------------------------------------------
-
-def short_evaluate(self, policy):
-    """Smoke tests only: one evaluation episode cut at 20 steps (Atari episodes run for minutes)."""
-    env = self.task.make_env(train=False, with_predicates=False)
-    obs, _ = env.reset(seed=0)
-    total = 0.0
-    for _ in range(20):
-        action = policy(obs[None])[0]
-        assert env.action_space.contains(action)
-        obs, r, term, trunc, _ = env.step(action)
-        total += float(r)
-        if term or trunc:
-            break
-    env.close()
-    return [total]
-
 
 @pytest.mark.parametrize("task_name", list(all_tasks()))
 def test_cli_smoke_every_task(task_name, tmp_path, monkeypatch):

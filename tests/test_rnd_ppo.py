@@ -1,7 +1,5 @@
 """RND-PPO (algorithms/rnd_ppo.py): the bonus falls as a state is revisited, the target stays fixed,
 the weight schedule (in code and in the log), determinism, learning, CLI smoke on every task."""
-import csv
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,27 +7,11 @@ import torch
 
 import run as entry
 from algorithms import rnd_ppo
-from conftest import CORRIDOR_LENGTH, corridor_args, spy_on
-from runkeeper.runlog import run_dir
+from conftest import (CORRIDOR_LENGTH, corridor_args, metric, read_csv, short_evaluate, spy_on, train_cli)
 from hp_hr.schedules import rnd_weight_schedule
 from predicates.registry import all_tasks, get_task
 
 TINY = ["--num-envs", "2", "--steps-per-update", "32", "--minibatch-size", "16", "--update-epochs", "2"]
-
-
-def train_cli(tmp_path, algo, env, *extra, seed=0):
-    argv = ["--algo", algo, "--env", env, "--seed", str(seed), "--out", str(tmp_path), "--quiet", *extra]
-    assert entry.main(argv) == 0
-    return run_dir(tmp_path, env, algo, seed)
-
-
-def read_csv(path: Path, drop=()):
-    with open(path) as fh:
-        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(fh)]
-
-
-def metric(rows, key):
-    return [float(r[key]) for r in rows if r.get(key, "") != ""]
 
 
 def test_intrinsic_reward_falls_as_a_state_is_revisited():
@@ -147,22 +129,6 @@ def test_rnd_ppo_learns_cartpole(tmp_path):
                   "--no-early-stop")
     returns = metric(read_csv(d / "evals.csv"), "return_mean")
     assert np.mean(returns[-3:]) > 200, returns
-
-
-def short_evaluate(self, policy):
-    """Smoke tests only: one evaluation episode cut at 20 steps (Atari episodes run for minutes)."""
-    env = self.task.make_env(train=False, with_predicates=False)
-    obs, _ = env.reset(seed=0)
-    total = 0.0
-    for _ in range(20):
-        action = policy(obs[None])[0]
-        assert env.action_space.contains(action)
-        obs, r, term, trunc, _ = env.step(action)
-        total += float(r)
-        if term or trunc:
-            break
-    env.close()
-    return [total]
 
 
 @pytest.mark.parametrize("task_name", list(all_tasks()))

@@ -15,7 +15,7 @@ from gymnasium import spaces
 
 import run
 from algorithms import sac
-from conftest import CORRIDOR_LENGTH, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward, spy_on
+from conftest import CORRIDOR_LENGTH, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward
 from hp_hr.hooks import PriorHook
 from hp_hr.schedules import beta_schedule
 from predicates.registry import all_tasks

@@ -1,0 +1,49 @@
+"""The layout rules of docs/design.md §1 (tests/layout.py prints the measured table)."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).resolve().parent
+spec = importlib.util.spec_from_file_location("layout", HERE / "layout.py")
+layout = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(layout)
+GRAPH = layout.import_graph()
+
+
+def packages_imported_by(package: str) -> set[str]:
+    return {d.split(".")[0] for m, deps in GRAPH.items() if m.split(".")[0] == package for d in deps} - {package}
+
+
+def test_hp_hr_is_the_method_and_imports_nothing_else_of_the_project():
+    assert packages_imported_by("hp_hr") == set()
+
+
+def test_algorithms_import_only_the_method_and_runkeeper_and_never_each_other():
+    assert packages_imported_by("algorithms") <= {"hp_hr", "runkeeper"}
+    for m, deps in GRAPH.items():
+        if m.startswith("algorithms."):
+            assert not any(d.startswith("algorithms") for d in deps), f"{m} imports {deps}"
+
+
+def test_runkeeper_protocol_and_predicates_keep_their_direction():
+    assert packages_imported_by("runkeeper") <= {"hp_hr"}
+    assert "algorithms" not in packages_imported_by("protocol")        # each run is its own process
+    assert packages_imported_by("predicates") <= {"hp_hr", "envs"}
+    assert packages_imported_by("envs") == set()
+
+
+def test_no_import_cycles():
+    assert layout.cycles(GRAPH) == []
+
+
+@pytest.mark.parametrize("name", layout.ALGORITHM_FILES)
+def test_each_algorithm_file_is_mostly_the_algorithm(name):
+    c = layout.classify(HERE.parent / "algorithms" / f"{name}.py")
+    assert c["total"] <= 350, c
+    assert c["algorithm"] >= 2 / 3 * c["total"], c
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert layout.cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}}) != []
+    assert layout.cycles({"a": {"b"}, "b": set()}) == []
