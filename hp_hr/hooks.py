@@ -10,20 +10,28 @@ so an algorithm file reads
 
 When the prior is off (beta0 = 0) the algorithm does not call the hook at all, so a base run and an
 H-variant with beta0 = lambda = 0 execute the same operations and draw the same random numbers.
+
+Two implementations of the same numbers: ``raw`` + ``HeuristicPrior.__call__`` (and
+``HashedMemory.update``) are the numpy reference, written stage by stage as the paper states them;
+with numba installed ``scores`` and ``observe`` run the compiled path of ``hp_hr/fast.py`` instead
+(about five calls per decision instead of fifty; the same numbers, tests/test_kernels.py).
 """
 from __future__ import annotations
 
 import numpy as np
 from gymnasium import spaces
 
+from hp_hr import kernels
+from hp_hr.fast import CompiledPath
 from hp_hr.memory import HashedMemory
 from hp_hr.prior import HeuristicPrior
 from hp_hr.subscores import lookahead_from_info, progress_signal, raw_subscores
 
 
+
 class PriorHook:
     def __init__(self, args, obs_space: spaces.Space, action_space: spaces.Space, device: str = "cpu",
-                 memory_size: int = 2 ** 18, memory_bits: int = 32):
+                 memory_size: int = 2 ** 18, memory_bits: int = 32, compiled: bool | None = None):
         self.prior = HeuristicPrior(args.weights_v)
         self.eta, self.kappa = args.eta, args.kappa
         self.device = device
@@ -41,6 +49,10 @@ class PriorHook:
             self.candidates = None
             self.memory = HashedMemory(obs_dim, bits=memory_bits, size=memory_size, seed=args.seed + 1,
                                        obs_scale=scale, action_low=action_space.low, action_high=action_space.high)
+        #: the compiled stages (hp_hr/fast.py, hp_hr/kernels.py) where numba is there, else None: the
+        #: numpy reference of this file, memory.py, subscores.py and prior.py runs
+        use = kernels.ENABLED if compiled is None else bool(compiled and kernels.AVAILABLE)
+        self.fast = CompiledPath(self, frames=obs_space.dtype == np.uint8 and obs_dim >= 1024) if use else None
 
     def raw(self, obs: np.ndarray, advantage: np.ndarray | None, info: dict | None = None,
             phi_s: np.ndarray | None = None, candidates: np.ndarray | None = None) -> np.ndarray:
@@ -61,15 +73,21 @@ class PriorHook:
                update: bool = True, numpy: bool = False):
         """(HP ``[B, A]``, h_hat ``[B, A, 4]``) as float32 tensors on the learner's device, or with
         ``numpy`` as float64 arrays."""
-        return self.prior(self.raw(obs, advantage, info, phi_s, candidates), update=update, device=self.device,
-                          numpy=numpy)
+        if self.fast is None or (candidates is not None and self.memory.action_low is None):
+            return self.prior(self.raw(obs, advantage, info, phi_s, candidates), update=update,
+                              device=self.device, numpy=numpy)
+        return self.fast.scores(obs, advantage, info, phi_s, candidates, update, numpy)
 
     def observe(self, obs: np.ndarray, actions: np.ndarray, delta: np.ndarray, reward: np.ndarray,
                 phi_s: np.ndarray, phi_next: np.ndarray, violation: np.ndarray,
                 next_qvar: np.ndarray | None = None) -> None:
         """Feed the memory with transitions and the TD errors the learner computed for them."""
-        self.memory.update(obs, actions, delta, progress_signal(reward, phi_s, phi_next),
-                           np.asarray(violation, dtype=np.float64), next_qvar)
+        progress = progress_signal(reward, phi_s, phi_next)
+        violation = np.asarray(violation, dtype=np.float64)
+        if self.fast is None:
+            self.memory.update(obs, actions, delta, progress, violation, next_qvar)
+            return
+        self.fast.observe(obs, actions, delta, progress, violation, next_qvar)
 
     def checkpoint_bytes(self, total_steps: int = 0) -> int:
         """What the hook takes in a checkpoint: the hashed memory's table and projection."""

@@ -1,0 +1,143 @@
+"""The prior's compiled path: what ``PriorHook.scores`` and ``observe`` run when numba is installed.
+
+It computes what the numpy reference computes (``PriorHook.raw``, ``HeuristicPrior.__call__``,
+``HashedMemory.update``), with the stages of ``hp_hr/kernels.py``, and hashes each state once:
+
+* **Decisions.**  One BLAS projection for the SimHash bits (the reference's own call), then three
+  compiled calls -- slot hash + table gather + raw sub-scores, the running z-score and the clip --
+  and the reference's ``h_hat @ w``.  Same bits as the reference.
+* **Updates.**  The decisions' codes are kept; when the batch the learner then absorbs is exactly
+  the observations it acted on since the last update (A2C's and PPO's rollouts), they are reused
+  instead of hashing the batch again.  Replay batches (DQN, SAC) are hashed afresh.
+* **Image frames** (uint8 observations of >= 1,024 bytes: Sokoban, MiniGrid, CoinRun).  There the
+  projection is most of a decision's cost, so at decisions each env's projection is kept (float64)
+  and carried to the next frame by the pixels that changed (``kernels.frame_step``); a new episode,
+  and every ``FRAME_REFRESH`` steps, gets a float32 projection as in the reference (by torch's BLAS).  The increments are exact
+  to float64 rounding, so the projection differs from a fresh float32 one by float32 rounding, as
+  the reference's own projections of one state do from one batch size to another (BLAS's last bits
+  depend on the batch: a state can get different float32 projections at a decision of 8 envs and in
+  an update of 40 rows).  The codes are the signs, so the two paths give the same codes except where
+  a projection lies within float32 rounding of 0, about 1e-6 of its spread; tests/test_kernels.py
+  checks the codes on real frames.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hp_hr import kernels
+from hp_hr.subscores import lookahead_from_info
+
+_NO_F = np.zeros((1, 1))                  # stand-ins for absent arrays (the kernels take fixed types)
+_NO_B = np.zeros((1, 1), dtype=bool)
+_NO_1 = np.zeros(1)
+PENDING_MAX = 4096                        # decisions whose codes are kept for the next update
+FRAME_REFRESH = 256                       # a frame's projection is recomputed in full this often
+
+
+class CompiledPath:
+    """Per-hook state of the compiled path (kept codes, per-env frames) and its two entry points."""
+
+    def __init__(self, hook, frames: bool):
+        self.hook = hook
+        self.frames = frames
+        self.pending: list[tuple[np.ndarray, np.ndarray]] = []     # (obs, codes) of recent decisions
+        self._frame_state = None          # (prev frames [B, d], projections [B, bits] float64, ages [B])
+
+    # ---- hashing ----------------------------------------------------------------------------
+    def codes(self, obs: np.ndarray, decision: bool) -> np.ndarray:
+        """SimHash codes ``[B]``; a decision's are kept for ``observe`` (and, for frames, its envs'
+        projections carried forward)."""
+        mem = self.hook.memory
+        if self.frames and decision:
+            codes = kernels.codes_of(self._frame_projections(np.ascontiguousarray(obs).reshape(len(obs), -1)))
+        else:                                              # HashedMemory.codes, its last two steps fused
+            x = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
+            if mem.obs_scale != 1.0:
+                x = x * np.float32(mem.obs_scale)
+            codes = kernels.codes_of(x @ mem.proj)
+        if decision:
+            if len(self.pending) >= PENDING_MAX:           # a learner that never feeds its decisions back
+                self.pending.clear()
+            self.pending.append((obs, codes))
+        return codes
+
+    def _frame_projections(self, x: np.ndarray) -> np.ndarray:
+        """Each env's projection of its frame ``x[b]``: carried forward by the changed pixels
+        (``kernels.frame_step``), or, for new episodes and every ``FRAME_REFRESH`` steps, a float32
+        projection of the frame as the reference's (unscaled: the 1/255 changes no sign)."""
+        proj = self.hook.memory.proj
+        st = self._frame_state
+        if st is None or st[0].shape != x.shape or st[3] is not proj:   # new shape, or a loaded memory
+            st = self._frame_state = (np.empty_like(x), np.empty((len(x), proj.shape[1])),
+                                      np.full(len(x), -1, dtype=np.int64), proj, torch.from_numpy(proj))
+        prev, y, age = st[:3]
+        full = kernels.frame_step(x, proj, prev, y, age, FRAME_REFRESH)
+        if full.any():
+            rows = np.flatnonzero(full)
+            fresh = x[rows]
+            # float32 product by torch's BLAS: at these shapes twice as fast as numpy's (which packs
+            # the whole projection at every call); its last bits differ, its signs are the same
+            y[rows] = (torch.from_numpy(fresh).float() @ st[4]).numpy()
+            prev[rows] = fresh
+            age[rows] = 0
+        return y
+
+    def codes_for_update(self, obs: np.ndarray) -> np.ndarray:
+        """The decisions' codes where ``obs`` is exactly the observations of the decisions since the
+        last update, in order (a rollout); otherwise the batch's own."""
+        pending, self.pending = self.pending, []
+        if pending and sum(len(o) for o, _ in pending) == len(obs):
+            start = 0
+            for o, _ in pending:
+                if not np.array_equal(obs[start:start + len(o)], o):
+                    break
+                start += len(o)
+            else:
+                return pending[0][1] if len(pending) == 1 else np.concatenate([c for _, c in pending])
+        return self.codes(obs, decision=False)
+
+    # ---- the two entry points ---------------------------------------------------------------
+    def scores(self, obs, advantage, info, phi_s, candidates, update: bool, numpy: bool):
+        hook = self.hook
+        mem, prior, norm = hook.memory, hook.prior, hook.prior.norm
+        codes = self.codes(obs, decision=True)
+        has_adv = advantage is not None
+        adv = np.ascontiguousarray(advantage, dtype=np.float64) if has_adv else _NO_F
+        if candidates is None:
+            la = (None, None, None)
+            if info is not None and "la_reward" in info:
+                la = lookahead_from_info(info, hook.n_actions, len(obs))
+            has_la = la[0] is not None
+            raw = kernels.raw_discrete(
+                codes, hook._cand_mix, mem.table, mem._size_u64, adv, has_adv,
+                np.ascontiguousarray(la[0]) if has_la else _NO_F, np.ascontiguousarray(la[1]) if has_la else _NO_F,
+                np.ascontiguousarray(la[2]) if has_la else _NO_B,
+                np.ascontiguousarray(phi_s, dtype=np.float64) if has_la else _NO_1, has_la, hook.eta, hook.kappa)
+        else:
+            cand = np.asarray(candidates)
+            mix = kernels.continuous_mix(np.ascontiguousarray(cand.reshape(-1, cand.shape[-1])), mem.action_low,
+                                         mem.action_high, mem.action_bins).reshape(cand.shape[:2])
+            raw = kernels.raw_per_state(codes, mix, mem.table, mem._size_u64, adv, has_adv, hook.eta, hook.kappa)
+        h_hat, norm.count = kernels.normalise(raw.reshape(-1, raw.shape[-1]), norm.mean, norm.var, norm._std,
+                                              norm.count, norm.eps, prior.clip, update and not norm.frozen)
+        h_hat = h_hat.reshape(raw.shape)
+        hp = prior.score(h_hat)                            # h_hat @ w: the reference's own call
+        if numpy:
+            return hp, h_hat
+        return (torch.from_numpy(hp.astype(np.float32)).to(hook.device),
+                torch.from_numpy(h_hat.astype(np.float32)).to(hook.device))
+
+    def observe(self, obs, actions, delta, progress, violation, next_qvar) -> None:
+        mem = self.hook.memory
+        codes = self.codes_for_update(obs)
+        acts = np.asarray(actions)
+        if mem.action_low is None:
+            mix = mem.action_mix(acts.astype(np.uint64))
+        else:
+            mix = kernels.continuous_mix(np.ascontiguousarray(acts.reshape(len(acts), -1)), mem.action_low,
+                                         mem.action_high, mem.action_bins)
+        has_q = next_qvar is not None
+        kernels.update_table(mem.table, mem._size_u64, codes, mix, np.ascontiguousarray(delta, dtype=np.float64),
+                             np.ascontiguousarray(progress, dtype=np.float64), np.ascontiguousarray(violation),
+                             np.ascontiguousarray(next_qvar, dtype=np.float64) if has_q else _NO_1, has_q)
