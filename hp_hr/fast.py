@@ -45,22 +45,16 @@ class CompiledPath:
         self._frame_state = None          # (prev frames [B, d], projections [B, bits] float64, ages [B])
 
     # ---- hashing ----------------------------------------------------------------------------
-    def codes(self, obs: np.ndarray, decision: bool) -> np.ndarray:
-        """SimHash codes ``[B]``; a decision's are kept for ``observe`` (and, for frames, its envs'
-        projections carried forward)."""
-        mem = self.hook.memory
+    def projections(self, obs: np.ndarray, decision: bool) -> np.ndarray:
+        """The SimHash projections ``[B, bits]`` whose signs are the codes: for frames at decisions
+        each env's carried projection, otherwise ``HashedMemory.codes``'s own float32 product."""
         if self.frames and decision:
-            codes = kernels.codes_of(self._frame_projections(np.ascontiguousarray(obs).reshape(len(obs), -1)))
-        else:                                              # HashedMemory.codes, its last two steps fused
-            x = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
-            if mem.obs_scale != 1.0:
-                x = x * np.float32(mem.obs_scale)
-            codes = kernels.codes_of(x @ mem.proj)
-        if decision:
-            if len(self.pending) >= PENDING_MAX:           # a learner that never feeds its decisions back
-                self.pending.clear()
-            self.pending.append((obs, codes))
-        return codes
+            return self._frame_projections(np.ascontiguousarray(obs).reshape(len(obs), -1))
+        mem = self.hook.memory
+        x = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
+        if mem.obs_scale != 1.0:
+            x = x * np.float32(mem.obs_scale)
+        return x @ mem.proj
 
     def _frame_projections(self, x: np.ndarray) -> np.ndarray:
         """Each env's projection of its frame ``x[b]``: carried forward by the changed pixels
@@ -83,6 +77,11 @@ class CompiledPath:
             age[rows] = 0
         return y
 
+    def remember(self, obs: np.ndarray, codes: np.ndarray) -> None:
+        if len(self.pending) >= PENDING_MAX:               # a learner that never feeds its decisions back
+            self.pending.clear()
+        self.pending.append((obs, codes))
+
     def codes_for_update(self, obs: np.ndarray) -> np.ndarray:
         """The decisions' codes where ``obs`` is exactly the observations of the decisions since the
         last update, in order (a rollout); otherwise the batch's own."""
@@ -95,49 +94,51 @@ class CompiledPath:
                 start += len(o)
             else:
                 return pending[0][1] if len(pending) == 1 else np.concatenate([c for _, c in pending])
-        return self.codes(obs, decision=False)
+        return kernels.codes_of(self.projections(obs, decision=False))
 
     # ---- the two entry points ---------------------------------------------------------------
     def scores(self, obs, advantage, info, phi_s, candidates, update: bool, numpy: bool):
         hook = self.hook
         mem, prior, norm = hook.memory, hook.prior, hook.prior.norm
-        codes = self.codes(obs, decision=True)
+        y = self.projections(obs, decision=True)
         has_adv = advantage is not None
         adv = np.ascontiguousarray(advantage, dtype=np.float64) if has_adv else _NO_F
+        upd = update and not norm.frozen
         if candidates is None:
             la = (None, None, None)
             if info is not None and "la_reward" in info:
                 la = lookahead_from_info(info, hook.n_actions, len(obs))
-            has_la = la[0] is not None
-            raw = kernels.raw_discrete(
-                codes, hook._cand_mix, mem.table, mem._size_u64, adv, has_adv,
-                np.ascontiguousarray(la[0]) if has_la else _NO_F, np.ascontiguousarray(la[1]) if has_la else _NO_F,
-                np.ascontiguousarray(la[2]) if has_la else _NO_B,
-                np.ascontiguousarray(phi_s, dtype=np.float64) if has_la else _NO_1, has_la, hook.eta, hook.kappa)
+            if la[0] is None:
+                codes, h_hat, norm.count = kernels.decide_discrete(
+                    y, hook._cand_mix, mem.table, mem._size_u64, adv, has_adv, _NO_F, _NO_F, _NO_B, _NO_1, False,
+                    hook.eta, hook.kappa, norm.mean, norm.var, norm._std, norm.count, norm.eps, prior.clip, upd)
+            else:
+                codes, h_hat, norm.count = kernels.decide_discrete(
+                    y, hook._cand_mix, mem.table, mem._size_u64, adv, has_adv, np.ascontiguousarray(la[0]),
+                    np.ascontiguousarray(la[1]), np.ascontiguousarray(la[2]),
+                    np.ascontiguousarray(phi_s, dtype=np.float64), True,
+                    hook.eta, hook.kappa, norm.mean, norm.var, norm._std, norm.count, norm.eps, prior.clip, upd)
         else:
-            cand = np.asarray(candidates)
-            mix = kernels.continuous_mix(np.ascontiguousarray(cand.reshape(-1, cand.shape[-1])), mem.action_low,
-                                         mem.action_high, mem.action_bins).reshape(cand.shape[:2])
-            raw = kernels.raw_per_state(codes, mix, mem.table, mem._size_u64, adv, has_adv, hook.eta, hook.kappa)
-        h_hat, norm.count = kernels.normalise(raw.reshape(-1, raw.shape[-1]), norm.mean, norm.var, norm._std,
-                                              norm.count, norm.eps, prior.clip, update and not norm.frozen)
-        h_hat = h_hat.reshape(raw.shape)
+            codes, h_hat, norm.count = kernels.decide_per_state(
+                y, np.ascontiguousarray(candidates), mem.action_low, mem.action_high, mem.action_bins, mem.table,
+                mem._size_u64, adv, has_adv, hook.eta, hook.kappa, norm.mean, norm.var, norm._std, norm.count,
+                norm.eps, prior.clip, upd)
+        self.remember(obs, codes)
         hp = prior.score(h_hat)                            # h_hat @ w: the reference's own call
         if numpy:
             return hp, h_hat
         return (torch.from_numpy(hp.astype(np.float32)).to(hook.device),
                 torch.from_numpy(h_hat.astype(np.float32)).to(hook.device))
 
-    def observe(self, obs, actions, delta, progress, violation, next_qvar) -> None:
+    def observe(self, obs, actions, delta, reward, phi_s, phi_next, violation, next_qvar) -> None:
         mem = self.hook.memory
         codes = self.codes_for_update(obs)
         acts = np.asarray(actions)
-        if mem.action_low is None:
-            mix = mem.action_mix(acts.astype(np.uint64))
-        else:
-            mix = kernels.continuous_mix(np.ascontiguousarray(acts.reshape(len(acts), -1)), mem.action_low,
-                                         mem.action_high, mem.action_bins)
+        discrete = mem.action_low is None
+        if not discrete:
+            acts = kernels.continuous_mix(np.ascontiguousarray(acts.reshape(len(acts), -1)), mem.action_low,
+                                          mem.action_high, mem.action_bins)
         has_q = next_qvar is not None
-        kernels.update_table(mem.table, mem._size_u64, codes, mix, np.ascontiguousarray(delta, dtype=np.float64),
-                             np.ascontiguousarray(progress, dtype=np.float64), np.ascontiguousarray(violation),
-                             np.ascontiguousarray(next_qvar, dtype=np.float64) if has_q else _NO_1, has_q)
+        kernels.update_table(mem.table, mem._size_u64, codes, acts, discrete, np.asarray(delta), np.asarray(reward),
+                             np.asarray(phi_s), np.asarray(phi_next), np.asarray(violation, dtype=np.float64),
+                             np.asarray(next_qvar) if has_q else _NO_1, has_q)

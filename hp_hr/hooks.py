@@ -82,12 +82,10 @@ class PriorHook:
                 phi_s: np.ndarray, phi_next: np.ndarray, violation: np.ndarray,
                 next_qvar: np.ndarray | None = None) -> None:
         """Feed the memory with transitions and the TD errors the learner computed for them."""
-        progress = progress_signal(reward, phi_s, phi_next)
-        violation = np.asarray(violation, dtype=np.float64)
-        if self.fast is None:
-            self.memory.update(obs, actions, delta, progress, violation, next_qvar)
-            return
-        self.fast.observe(obs, actions, delta, progress, violation, next_qvar)
+        if self.fast is not None:
+            return self.fast.observe(obs, actions, delta, reward, phi_s, phi_next, violation, next_qvar)
+        self.memory.update(obs, actions, delta, progress_signal(reward, phi_s, phi_next),
+                           np.asarray(violation, dtype=np.float64), next_qvar)
 
     def checkpoint_bytes(self, total_steps: int = 0) -> int:
         """What the hook takes in a checkpoint: the hashed memory's table and projection."""

@@ -165,6 +165,30 @@ def raw_per_state(codes, mix, table, size, adv, has_adv, eta, kappa):
 
 
 @_jit
+def decide_discrete(y, cand_mix, table, size, adv, has_adv, la_r, la_phi, la_v, phi_s, has_la, eta, kappa,
+                    mean, var, std, count, eps, clip, update):
+    """One decision, discrete actions: codes from the projections ``y``, raw sub-scores, z-score.
+    Returns (codes ``[B]``, h_hat ``[B, A, 4]``, the running count)."""
+    codes = codes_of(y)
+    raw = raw_discrete(codes, cand_mix, table, size, adv, has_adv, la_r, la_phi, la_v, phi_s, has_la, eta, kappa)
+    h, count = normalise(raw.reshape(-1, 4), mean, var, std, count, eps, clip, update)
+    return codes, h.reshape(raw.shape), count
+
+
+@_jit
+def decide_per_state(y, actions, low, high, nbins, table, size, adv, has_adv, eta, kappa,
+                     mean, var, std, count, eps, clip, update):
+    """One decision over per-state continuous candidates ``actions`` ``[B, K, D]``.
+    Returns (codes ``[B]``, h_hat ``[B, K, 4]``, the running count)."""
+    codes = codes_of(y)
+    n, k, dim = actions.shape
+    mix = continuous_mix(actions.reshape(n * k, dim), low, high, nbins).reshape(n, k)
+    raw = raw_per_state(codes, mix, table, size, adv, has_adv, eta, kappa)
+    h, count = normalise(raw.reshape(-1, 4), mean, var, std, count, eps, clip, update)
+    return codes, h.reshape(raw.shape), count
+
+
+@_jit
 def continuous_mix(actions, low, high, nbins):
     """The action half of the slot hash of continuous actions ``[N, D]``: per-dimension bins on
     [low, high] (``nbins`` of them), the bin pattern as a base-``nbins`` number, then mixed."""
@@ -229,18 +253,28 @@ def normalise(x, mean, var, std, count, eps, clip, update):
 
 
 @_jit
-def update_table(table, size, codes, action_mix, delta, progress, violation, next_qvar, has_qvar):
-    """Absorb a batch of transitions (state codes ``[N]``, their actions' halves of the hash ``[N]``)
-    into the table (HashedMemory.update, exactly).
+def update_table(table, size, codes, actions, discrete, delta, reward, phi_s, phi_next, violation, next_qvar,
+                 has_qvar):
+    """Absorb a batch of transitions into the table (PriorHook.observe -> HashedMemory.update, exactly).
 
-    Per slot, the batch's sums run over the rows in input order (as ``np.bincount``); the merge with
-    the slot's old statistics is Chan's.  ``next_qvar`` is read when ``has_qvar`` (else 0)."""
+    ``codes`` ``[N]`` are the states' SimHash codes; ``actions`` ``[N]`` the discrete actions
+    (``discrete``) or the continuous actions' halves of the hash (``continuous_mix``).  The progress
+    r + max(Phi(s') - Phi(s), 0) is formed here as ``progress_signal`` forms it (the difference in the
+    inputs' own precision).  Per slot, the batch's sums run over the rows in input order (as
+    ``np.bincount``); the merge with the slot's old statistics is Chan's.  ``next_qvar`` is read when
+    ``has_qvar`` (else 0)."""
     n = codes.shape[0]
     if n == 0:
         return
     idx = np.empty(n, np.intp)
+    progress = np.empty(n)
     for i in range(n):
-        idx[i] = _slot(codes[i] * _MIX, action_mix[i], size)
+        mix = np.uint64(actions[i])
+        if discrete:
+            mix = (mix + _ONE) * _MIX2
+        idx[i] = _slot(codes[i] * _MIX, mix, size)
+        d = phi_next[i] - phi_s[i]
+        progress[i] = float(reward[i]) + (d if (d >= 0.0 or d != d) else 0.0)
     order = np.argsort(idx, kind="mergesort")           # stable: each slot's rows stay in input order
     start = 0
     while start < n:
@@ -255,15 +289,15 @@ def update_table(table, size, codes, action_mix, delta, progress, violation, nex
         sq = 0.0
         for r in range(start, stop):
             i = order[r]
-            sd += delta[i]
+            sd += float(delta[i])
             sp += progress[i]
             sv += violation[i]
             if has_qvar:
-                sq += next_qvar[i]
+                sq += float(next_qvar[i])
         mean_d = sd / n_b
         m2_b = 0.0
         for r in range(start, stop):
-            e = delta[order[r]] - mean_d
+            e = float(delta[order[r]]) - mean_d
             m2_b += e * e
         n_a = table[0, s]
         tot = n_a + n_b

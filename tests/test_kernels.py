@@ -113,9 +113,9 @@ def test_a_rollout_reuses_the_decisions_codes_and_anything_else_is_hashed_afresh
     ref, fast = pair(spaces.Box(0, 255, (7, 7, 3), np.uint8), spaces.Discrete(3))
     assert fast.fast.frames is False                      # 147 bytes: hashed by BLAS, as the reference
     calls = []
-    original = fast.fast.codes
-    monkeypatch.setattr(fast.fast, "codes", lambda obs, decision: (calls.append(len(obs)) if not decision else None)
-                        or original(obs, decision))
+    original = fast.fast.projections
+    monkeypatch.setattr(fast.fast, "projections", lambda obs, decision: (calls.append(len(obs)) if not decision
+                                                                         else None) or original(obs, decision))
     for update in range(4):
         rollout = [rng.integers(0, 256, size=(2, 7, 7, 3), dtype=np.uint8) for _ in range(5)]
         for obs in rollout:
@@ -159,11 +159,11 @@ def test_frames_get_the_references_codes_from_their_incremental_projections(task
     ref, fast = pair(obs_space, spaces.Discrete(5))
     assert fast.fast.frames and int(np.prod(seq.shape[2:])) >= 1024
     for obs in seq:
-        assert same_bits(ref.memory.codes(obs), fast.fast.codes(obs, decision=True))
+        assert same_bits(ref.memory.codes(obs), kernels.codes_of(fast.fast.projections(obs, decision=True)))
     ages = fast.fast._frame_state[2]
     assert (ages > 0).all() and ages.max() < 256          # the incremental path ran, and was refreshed
     flat = seq.reshape((-1,) + seq.shape[2:])
-    assert same_bits(ref.memory.codes(flat), fast.fast.codes(flat, decision=False))
+    assert same_bits(ref.memory.codes(flat), kernels.codes_of(fast.fast.projections(flat, decision=False)))
     assert len(np.unique(ref.memory.codes(flat))) > 10     # the frames are not all one state
 
 
