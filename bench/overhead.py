@@ -5,14 +5,23 @@
     python bench/overhead.py --cases dqn-CartPole --pairs 5
     python bench/overhead.py --profile            # also cProfile one H-run per case: where the time goes
     python bench/overhead.py --smoke              # tiny budgets: checks that the script starts
+    python bench/overhead.py --paper --pairs 3 --scale 0.5   # the paper pairs only (issue 19's goal)
 
 Pairs: dqn/h-dqn, a2c/h-a2c, ppo/h-ppo on CartPole-v1 (no lookahead) and MiniGrid-DoorKey-5x5
 (lookahead: the task's exact model predicts every action's reward, Phi and violation), sac/h-sac on
 Pendulum-v1 (no lookahead; SAC has no discrete lookahead task); then the same pairs on paper tasks
 with the paper's networks (Sec. IV-A, IV-D): dqn and ppo on Pong-RAM, a2c on Sokoban-10x10 and ppo
-on MiniGrid-DoorKey-8x8 (both with lookahead, CNN), sac on BipedalWalker-v3.  Same seed and budget; base and
-H-variant alternate A B A B; overhead = time(H) / time(base) - 1, median and range over the pairs.
-The goal (the paper's figure, Sec. IV-H): <= 5 % with lookahead, <= 3 % without.
+on MiniGrid-DoorKey-8x8 (both with lookahead, CNN), sac on BipedalWalker-v3, and the rest of the paper's
+pairs (``--paper`` selects them all): dqn on the other four Atari-RAM tasks, ppo on Sokoban-10x10,
+a2c on DoorKey-8x8, ppo on CoinRun and LunarLander, sac on LunarLanderContinuous.  Same seed and
+budget; base and H-variant alternate A B A B; overhead = time(H) / time(base) - 1, median and range
+over the pairs.  The goal (the paper's figure, Sec. IV-H; issue 19): <= 5 % on every paper pair.
+
+Besides the end-to-end ratio, the "hook %" column is the CPU time spent inside the two calls of the
+prior (``PriorHook.scores`` and ``observe``) during the H runs, over the base run's time: the
+prior's own share, which the load of a shared machine moves far less than the ratio of two runs.
+(The end-to-end ratio also carries what differs between the runs besides the prior: the H-variant
+acts differently, so its episodes, resets and evaluations are not the base run's.)
 
 Timed as in bench/throughput.py: CPU time of ``train`` in this process minus evaluation (the
 wall-clock ratio is printed beside it; on a shared machine the CPU-time one is the steady figure) (evaluated only at
@@ -31,6 +40,7 @@ import os
 import pstats
 import sys
 import tempfile
+import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")      # before numpy loads its BLAS: one thread
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -53,10 +63,47 @@ CASES = {
     "a2c-Sokoban": ("a2c", "Sokoban-10x10", 4_000, 200, []),
     "ppo-DoorKey8": ("ppo", "MiniGrid-DoorKey-8x8", 2 * 2048, 256, []),
     "sac-Bipedal": ("sac", "BipedalWalker-v3", 4_000, 300, ["--learning-starts", "1000"]),
+    # the rest of the paper's pairs (Table 3)
+    "dqn-Breakout": ("dqn", "Breakout-RAM", 8_000, 200, ["--learning-starts", "2000"]),
+    "dqn-SpaceInvaders": ("dqn", "SpaceInvaders-RAM", 8_000, 200, ["--learning-starts", "2000"]),
+    "dqn-MsPacman": ("dqn", "MsPacman-RAM", 8_000, 200, ["--learning-starts", "2000"]),
+    "dqn-Montezuma": ("dqn", "Montezuma-RAM", 8_000, 200, ["--learning-starts", "2000"]),
+    "ppo-Sokoban": ("ppo", "Sokoban-10x10", 2 * 2048, 256, []),
+    "a2c-DoorKey8": ("a2c", "MiniGrid-DoorKey-8x8", 4_000, 200, []),
+    "ppo-CoinRun": ("ppo", "CoinRun", 2 * 2048, 256, []),
+    "ppo-LunarLander": ("ppo", "LunarLander-v2", 4 * 2048, 256, []),
+    "sac-LunarLanderCont": ("sac", "LunarLanderContinuous-v2", 4_000, 300, ["--learning-starts", "1000"]),
 }
+PAPER_CASES = ("dqn-Pong", "dqn-Breakout", "dqn-SpaceInvaders", "dqn-MsPacman", "dqn-Montezuma", "ppo-Pong",
+               "a2c-Sokoban", "ppo-Sokoban", "a2c-DoorKey8", "ppo-DoorKey8", "ppo-CoinRun", "ppo-LunarLander",
+               "sac-LunarLanderCont", "sac-Bipedal")
 SMOKE_CASES = ("dqn-CartPole", "a2c-CartPole", "ppo-CartPole", "sac-Pendulum")   # --smoke: the cheap ones
 SMOKE_EXTRA = {"dqn": ["--learning-starts", "100"], "sac": ["--learning-starts", "100"],
                "ppo": ["--num-envs", "4", "--steps-per-update", "128"]}
+
+
+class HookClock:
+    """CPU seconds spent inside ``PriorHook.scores`` and ``PriorHook.observe`` (installed once)."""
+
+    seconds = 0.0
+    _installed = False
+
+    @classmethod
+    def install(cls) -> None:
+        if cls._installed:
+            return
+        from hp_hr.hooks import PriorHook
+        for name in ("scores", "observe"):
+            original = getattr(PriorHook, name)
+
+            def timed(self, *a, _original=original, **kw):
+                c0 = time.process_time()
+                try:
+                    return _original(self, *a, **kw)
+                finally:
+                    cls.seconds += time.process_time() - c0
+            setattr(PriorHook, name, timed)
+        cls._installed = True
 
 
 def profile_h_run(algo: str, env: str, steps: int, extra: list[str], out: str, top: int = 18) -> str:
@@ -85,13 +132,14 @@ def profile_h_run(algo: str, env: str, steps: int, extra: list[str], out: str, t
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, from {', '.join(CASES)}")
+    p.add_argument("--paper", action="store_true", help="the paper's pairs only (overrides --cases)")
     p.add_argument("--pairs", type=int, default=3, help="A/B pairs per case")
     p.add_argument("--scale", type=float, default=1.0, help="multiply every budget")
     p.add_argument("--profile", action="store_true", help="cProfile one H-run per case and print the hot spots")
     p.add_argument("--json", default="", help="also write the figures to this JSON file")
     p.add_argument("--smoke", action="store_true", help="tiny budgets, one pair: checks the script starts")
     a = p.parse_args(argv)
-    names = [c for c in a.cases.split(",") if c]
+    names = list(PAPER_CASES) if a.paper else [c for c in a.cases.split(",") if c]
     for c in names:
         if c not in CASES:
             p.error(f"--cases: unknown case {c!r}; choose from {', '.join(CASES)}")
@@ -99,8 +147,9 @@ def main(argv: list[str] | None = None) -> int:
         a.pairs, names = 1, [c for c in names if c in SMOKE_CASES]
     m = print_machine("HP/HR overhead: base vs H-variant, training wall-clock (alternating A B A B)")
     print("# seconds of CPU time of the process (time.process_time, robust to other jobs); wall-clock beside it")
-    print(f"{'case':<14} {'lookahead':>9} {'steps':>7} {'base s':>7} {'H s':>7} {'overhead % CPU median [range]':>30}"
-          f" {'overhead % wall median [range]':>31}")
+    print(f"{'case':<19} {'lookahead':>9} {'steps':>7} {'base s':>7} {'H s':>7} {'overhead % CPU median [range]':>30}"
+          f" {'overhead % wall median [range]':>31} {'hook % median [range]':>22}")
+    HookClock.install()
     results = {"machine": m, "cases": {}}
     with tempfile.TemporaryDirectory(prefix="hphr-overhead-") as out:
         for name in names:
@@ -109,27 +158,36 @@ def main(argv: list[str] | None = None) -> int:
                 steps, extra = smoke_steps, SMOKE_EXTRA.get(algo, [])
             else:
                 steps = max(int(steps * a.scale), 2048 if algo == "ppo" else 1)   # PPO: at least one update
-            base_t, h_t, base_w, h_w = [], [], [], []
+            base_t, h_t, base_w, h_w, hook_t = [], [], [], [], []
             if not a.smoke:       # not timed: first-call set-up and lazy imports of both sides
                 for algo_name in (algo, "h-" + algo):
                     run_ours(algo_name, env, 0, smoke_steps, SMOKE_EXTRA.get(algo, []), out)
             for pair in range(a.pairs):
                 b = run_ours(algo, env, 0, steps, extra, out)
+                HookClock.seconds = 0.0
                 h = run_ours("h-" + algo, env, 0, steps, extra, out)
+                hook_t.append(HookClock.seconds)
                 base_t.append(b["cpu_seconds"]); h_t.append(h["cpu_seconds"])
                 base_w.append(b["seconds"]); h_w.append(h["seconds"])
             over = 100 * (np.array(h_t) / np.array(base_t) - 1)
             over_w = 100 * (np.array(h_w) / np.array(base_w) - 1)
+            hook = 100 * np.array(hook_t) / np.array(base_t)
             from predicates.registry import get_task
             la = "yes" if get_task(env).has_lookahead else "no"
-            print(f"{name:<14} {la:>9} {steps:>7,} {np.median(base_t):>7.2f} {np.median(h_t):>7.2f} "
-                  f"{median_range(over):>30} {median_range(over_w):>31}")
+            print(f"{name:<19} {la:>9} {steps:>7,} {np.median(base_t):>7.2f} {np.median(h_t):>7.2f} "
+                  f"{median_range(over):>30} {median_range(over_w):>31} {median_range(hook):>22}")
             sys.stdout.flush()
             results["cases"][name] = {"steps": steps, "lookahead": la, "base_cpu_s": base_t, "h_cpu_s": h_t,
                                       "base_wall_s": base_w, "h_wall_s": h_w, "overhead_cpu_pct": over.tolist(),
-                                      "overhead_wall_pct": over_w.tolist()}
+                                      "overhead_wall_pct": over_w.tolist(), "hook_cpu_s": hook_t,
+                                      "hook_pct": hook.tolist()}
             if a.profile:
                 print(profile_h_run("h-" + algo, env, steps, extra, out))
+    paper = [n for n in names if n in PAPER_CASES]
+    if paper and not a.smoke:
+        worst = max(paper, key=lambda n: np.median(results["cases"][n]["overhead_cpu_pct"]))
+        print(f"# paper pairs: the largest median overhead is {worst}'s, "
+              f"{np.median(results['cases'][worst]['overhead_cpu_pct']):.1f} % (goal <= 5 %)")
     print(f"# load average at the end {[round(x, 2) for x in os.getloadavg()]}")
     if a.json:
         with open(a.json, "w") as fh:
