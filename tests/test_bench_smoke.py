@@ -52,6 +52,15 @@ def test_parity_smoke_evaluates_both_sides():
         assert "spread" in " ".join(r)
 
 
+def test_floor_smoke_prints_the_parts_and_ours_over_their_sum():
+    rows = table_rows(run_script("floor.py"))
+    assert [r[0] for r in rows] == ["ppo-CartPole", "dqn-CartPole"]
+    for r in rows:
+        env, fwd, upd, floor, ours = (float(x) for x in r[2:7])
+        assert min(env, fwd, upd) > 0 and floor == pytest.approx(env + fwd + upd, abs=0.2)
+        assert float(r[7]) == pytest.approx(ours / floor, rel=0.05)   # one round: the median is the ratio
+
+
 def test_memory_smoke_reports_a_peak_rss():
     rows = table_rows(run_script("memory.py"))
     assert rows and rows[0][0] == "dqn-Pong-RAM-full"
