@@ -34,6 +34,13 @@ class Mutation:
     old: str
     new: str
     tests: tuple[str, ...]  # pytest node ids or "file::-k expression" selections
+    env: tuple[tuple[str, str], ...] = ()   # set for the tests: NUMPY runs the prior's numpy reference
+
+
+# the prior has two paths (hp_hr/hooks.py): numba's kernels (hp_hr/kernels.py) where numba is
+# installed, else the numpy reference.  A mutation of the reference runs its tests on the reference,
+# and each is repeated on the kernel, so that both paths the suite may take are shown to bite.
+NUMPY = (("HPHR_KERNELS", "numpy"),)
 
 
 M = Mutation
@@ -59,12 +66,22 @@ MUTATIONS = (
     # ---- the prior (Sec. III-A) --------------------------------------------------------------
     M("prior-no-clip", "Sec. III-A: drop the clip of the z-scores to [-1, 1]", "hp_hr/prior.py",
       "return np.minimum(h_hat, self.clip, out=h_hat)", "return (x - self.norm.mean) / self.norm.std",
-      ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",)),
+      ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",), NUMPY),
     M("prior-no-zscore", "Sec. III-A: drop the online z-score (clip the raw sub-scores)", "hp_hr/prior.py",
       "h_hat = (x - self.norm.mean) / self.norm.std", "h_hat = x.copy()",
-      ("tests/test_dqn.py::test_h_dqn_acts_by_alg1_l5_l6_with_the_prior",)),
+      ("tests/test_dqn.py::test_h_dqn_acts_by_alg1_l5_l6_with_the_prior",), NUMPY),
     M("dana-wrong-sign", "Sec. III-A: dana with the wrong sign", "hp_hr/subscores.py",
       "raw[..., 1] = progress", "raw[..., 1] = -progress",
+      ("tests/test_a2c.py::test_h_a2c_acts_from_pi_prime",), NUMPY),
+    M("kernel-no-clip", "Sec. III-A, compiled path: drop the clip of the z-scores", "hp_hr/kernels.py",
+      "            if z < -clip:                               # np.maximum / np.minimum: NaN stays NaN\n"
+      "                z = -clip\n            if z > clip:\n                z = clip\n", "",
+      ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",)),
+    M("kernel-no-zscore", "Sec. III-A, compiled path: drop the online z-score", "hp_hr/kernels.py",
+      "z = (x[i, j] - mean[j]) / std[j]", "z = x[i, j]",
+      ("tests/test_dqn.py::test_h_dqn_acts_by_alg1_l5_l6_with_the_prior",)),
+    M("kernel-dana-wrong-sign", "Sec. III-A, compiled path: dana with the wrong sign", "hp_hr/kernels.py",
+      "raw[b, a, 1] = prog ", "raw[b, a, 1] = -prog ",
       ("tests/test_a2c.py::test_h_a2c_acts_from_pi_prime",)),
     M("prior-beta-twice", "Sec. III-A: logits + 2 beta_t HP", "hp_hr/prior.py",
       "return logits + beta * hp", "return logits + 2 * beta * hp",
@@ -143,7 +160,7 @@ def run_one(m: Mutation, scratch: Path, pristine: Path) -> tuple[bool, str]:
     target.write_text(original.replace(m.old, m.new))
     try:
         compile(target.read_text(), str(target), "exec")
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1", **dict(m.env)}
         cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *m.tests]
         out = subprocess.run(cmd, cwd=scratch, env=env, capture_output=True, text=True)
     except SyntaxError as exc:
