@@ -541,7 +541,10 @@ def select_config(out: Path, task: str, base: str, candidates: dict[str, tuple[s
     held-out seeds (threshold from the base algorithm's curve on the same seeds); ties go to the
     higher median final score, then to the first candidate listed."""
     from protocol import endpoints as ep
-    base_runs = [ep.load_run(run_dir(out, task, base, s)) for s in seeds]
+    try:
+        base_runs = [ep.load_run(run_dir(out, task, base, s)) for s in seeds]
+    except ep.RunFolderError as exc:                   # e.g. a baseline run that failed: no threshold to tune on
+        raise UsageError(f"--tune: the baseline {base} on {task} cannot be used ({exc}); rerun it with --fresh") from None
     thr = ep.baseline_threshold(base_runs)
     base_med = float(np.median([ep.run_endpoints(r, thr)["steps_to_80"] for r in base_runs]))
     rows = []
@@ -669,6 +672,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="with --tune: the baselines' own knobs, tuned with the same seeds and budget")
     p.add_argument("--report", default="", metavar="RUNS_DIR", help="write the tables and figures for RUNS_DIR")
     p.add_argument("--report-out", default="", help="where the report goes (default: RUNS_DIR/report; --out works too)")
+    p.add_argument("--report-family", default="paper", choices=["paper", "full"],
+                   help="Holm's primary family: one primary pair per task (paper, Sec. VI) or every pair (full)")
     p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
     p.add_argument("--entry", default=str(RUN_PY), help=argparse.SUPPRESS)   # tests: a fake run.py
     return p
@@ -686,7 +691,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from protocol import report
         # the issue spells it --report RUNS_DIR --out DIR; --report-out says the same
         explicit_out = any(t == "--out" or t.startswith("--out=") for t in argv)
-        return report.main(ns.report, ns.report_out or (ns.out if explicit_out else None))
+        return report.main(ns.report, ns.report_out or (ns.out if explicit_out else None), family=ns.report_family)
 
     if ns.workers < 1:
         raise UsageError(f"--workers: must be >= 1, got {ns.workers}")

@@ -354,3 +354,12 @@ def test_tune_dry_run_lists_the_grid_on_held_out_seeds_and_runs_nothing(tmp_path
     assert len(lines) - len(h_runs) == 2            # and the baseline on the same seeds
     assert all("--seed 1 " in ln or "--seed 2 " in ln for ln in lines)
     assert not any(tmp_path.iterdir())
+
+
+def test_report_family_reaches_the_report(tmp_path, monkeypatch):
+    from protocol import grid, report
+    seen = {}
+    monkeypatch.setattr(report, "main", lambda runs, out=None, family="paper": seen.update(family=family) or 0)
+    assert grid.main(["--report", str(tmp_path), "--report-family", "full"]) == 0
+    assert seen == {"family": "full"}
+    assert grid.main(["--report", str(tmp_path)]) == 0 and seen == {"family": "paper"}
