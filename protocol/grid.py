@@ -730,9 +730,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("note: " + n)
     if not jobs:
         raise UsageError("the grid is empty after leaving out unavailable combinations")
-    if ns.dry_run:
-        for j in jobs:
-            print(" ".join(j.command(Path(ns.out).resolve(), ns.entry)))
+    if ns.dry_run:                                   # the commands, each with its estimated CPU cost
+        from protocol import cost
+        known = _registry().all_tasks()
+        estimates = cost.estimate(jobs, {t: known[t] for t in {j.task for j in jobs}})
+        for j, cpu_s in estimates:
+            est = f"~{cpu_s / 3600:.2f} CPU-h" if cpu_s == cpu_s else "not measured"
+            print(" ".join(j.command(Path(ns.out).resolve(), ns.entry)) + f"    # {est}")
+        for line in cost.summary_lines(estimates):
+            print(line)
         return 0
     info = {"protocol": ns.protocol or "custom", "seeds": sorted({j.seed for j in jobs}),
             "ablations": ablations, "passthrough": list(passthrough), "notes": notes}

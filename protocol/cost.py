@@ -1,0 +1,71 @@
+"""What a grid costs: CPU-hours per run from the CPU time this project measured for each (task,
+algorithm) pair (bench/speeds.py writes protocol/speeds.json), for ``run.py --protocol ... --dry-run``.
+
+    cpu_s(run) = budget x train_cpu_s_per_step + evaluations x episodes x eval_cpu_s_per_episode
+
+The evaluation term takes the untrained policy's episode length for every evaluation (trained
+policies may live longer, e.g. in Pong or Breakout, or shorter); checkpoints and logs are left out.
+A pair without a measurement is marked and left out of the total.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+SPEEDS = Path(__file__).resolve().parent / "speeds.json"
+
+
+def load_speeds(path: Path = SPEEDS) -> dict:
+    try:
+        return json.loads(Path(path).read_text()).get("pairs", {})
+    except (OSError, ValueError):
+        return {}
+
+
+def evaluations(budget: int, eval_every: int) -> int:
+    """Evaluations of a run: at step 0, every ``eval_every`` steps, and the final one at the budget."""
+    return budget // eval_every + 1 + (budget % eval_every != 0)
+
+
+def run_cpu_seconds(speed: dict | None, budget: int, eval_every: int, episodes: int) -> float:
+    if not speed:
+        return math.nan
+    return (budget * speed["train_cpu_s_per_step"]
+            + evaluations(budget, eval_every) * episodes * speed["eval_cpu_s_per_episode"])
+
+
+def job_settings(job, task) -> tuple[int, int, int]:
+    """(budget, eval_every, episodes) a grid job runs with: its flags, else the task's defaults (with
+    run.py's rule that a budget shorter than ten intervals evaluates ten times)."""
+    from protocol.grid import flag_values
+    flags = flag_values(job.flags)
+    budget = int(flags.get("total_steps", task.budget))
+    every = int(flags.get("eval_every", task.eval_every if budget >= 10 * task.eval_every else max(1, budget // 10)))
+    episodes = int(flags.get("eval_episodes", task.eval_episodes))
+    return budget, every, episodes
+
+
+def estimate(jobs, tasks: dict, speeds: dict | None = None) -> list[tuple[object, float]]:
+    """(job, CPU seconds or NaN) for each job."""
+    speeds = load_speeds() if speeds is None else speeds
+    out = []
+    for j in jobs:
+        budget, every, episodes = job_settings(j, tasks[j.task])
+        out.append((j, run_cpu_seconds(speeds.get(f"{j.task}|{j.algo}"), budget, every, episodes)))
+    return out
+
+
+def summary_lines(estimates, cores=(2, 16, 64, 256)) -> list[str]:
+    """The total, what is not measured, and the wall-clock on N single-thread cores (at best the total
+    over N, never less than the longest run)."""
+    known = [c for _, c in estimates if math.isfinite(c)]
+    missing = sorted({f"{j.task}|{j.algo}" for j, c in estimates if not math.isfinite(c)})
+    total_h = sum(known) / 3600
+    longest_h = max(known, default=0.0) / 3600
+    lines = [f"estimated CPU time: {total_h:,.1f} CPU-hours for {len(known)} runs (longest run {longest_h:,.1f} h)"]
+    for n in cores:
+        lines.append(f"  on {n:>3} cores (one run per core, Ray or --workers {n}): at least {max(total_h / n, longest_h):,.1f} h")
+    if missing:
+        lines.append(f"  not measured (left out of the total; python bench/speeds.py measures them): {', '.join(missing)}")
+    return lines

@@ -1,0 +1,34 @@
+"""protocol/cost.py: the CPU-hours that --dry-run prints."""
+import math
+
+from protocol import cost
+from protocol.grid import Job, main as grid_main
+
+
+def test_evaluations_count_the_first_the_intervals_and_the_last():
+    assert cost.evaluations(50_000, 2_500) == 21                 # 0, 2500, ..., 50000
+    assert cost.evaluations(1_000, 300) == 5                     # 0, 300, 600, 900 and the final 1000
+
+
+def test_a_run_costs_its_training_and_its_evaluations():
+    speed = {"train_cpu_s_per_step": 1e-3, "eval_cpu_s_per_episode": 0.5}
+    assert math.isclose(cost.run_cpu_seconds(speed, 10_000, 5_000, 4), 10.0 + 3 * 4 * 0.5)
+    assert math.isnan(cost.run_cpu_seconds(None, 10_000, 5_000, 4))
+
+
+def test_the_summary_totals_what_is_measured_and_names_the_rest():
+    a, b = Job("ppo", "T", 0), Job("h-ppo", "T", 0)
+    lines = cost.summary_lines([(a, 7200.0), (b, float("nan"))], cores=(2, 4))
+    assert lines[0].startswith("estimated CPU time: 2.0 CPU-hours for 1 runs (longest run 2.0 h)")
+    assert "at least 2.0 h" in lines[1]                           # never less than the longest run
+    assert "not measured" in lines[-1] and "T|h-ppo" in lines[-1]
+
+
+def test_dry_run_prints_each_run_with_its_estimate(capsys, monkeypatch):
+    monkeypatch.setattr(cost, "load_speeds", lambda path=cost.SPEEDS: {
+        "CartPole-v1|dqn": {"train_cpu_s_per_step": 2e-3, "eval_cpu_s_per_episode": 0.1}})
+    assert grid_main(["--protocol", "small", "--env", "CartPole-v1", "--algo", "dqn", "--dry-run"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    runs = [ln for ln in out if "--algo dqn" in ln]
+    assert len(runs) == 10 and all(ln.endswith("# ~0.03 CPU-h") for ln in runs)   # 50k x 2 ms + 21 x 10 x 0.1 s
+    assert any(ln.startswith("estimated CPU time: 0.3 CPU-hours for 10 runs") for ln in out)
