@@ -194,8 +194,12 @@ def expand(algos: Sequence[str], tasks: Sequence[str], seeds: Sequence[int], fla
 
 
 def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], algos: Sequence[str] = (),
-                  tasks: Sequence[str] = (), registry=None) -> tuple[list[Job], list[str]]:
-    """The jobs of ``--protocol paper|small|quick`` (optionally restricted by --algo / --env) and notes."""
+                  tasks: Sequence[str] = (), registry=None, columns: str = "all") -> tuple[list[Job], list[str]]:
+    """The jobs of ``--protocol paper|small|quick`` (optionally restricted by --algo / --env) and notes.
+
+    ``columns="pairs"`` keeps only each task's (base, H-variant) pairs: the extra columns of
+    ``--protocol small`` (HR only, HP only, RND) and the paper's secondary baselines are left out,
+    so that a grid that cannot finish at once runs the pairs first."""
     registry = registry or _registry()
     known = registry.all_tasks()
     notes = []
@@ -220,10 +224,10 @@ def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], 
         if tasks and task not in tasks:
             continue
         methods = [m for pair in pairs for m in pair]
-        if name == "paper" and any(base == "ppo" for base, _ in pairs):
+        if name == "paper" and columns == "all" and any(base == "ppo" for base, _ in pairs):
             methods += [m for m in SECONDARY if m in known[task].algos]
         variants = [(m, "", ()) for m in methods]
-        if name == "small":
+        if name == "small" and columns == "all":
             variants += [(m, "", ()) for m in SMALL_TASKS[task]["also"]]
             variants += [(m, "hp-only", ("--lam", "0")) for m in SMALL_TASKS[task]["hp_only"]]
         for algo, tag, extra in dict.fromkeys(variants):
@@ -662,6 +666,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--protocol", default="", choices=["", "paper", "small", "quick"],
                    help="paper: the 10 tasks x pairs x 10 seeds at the paper's budgets; small: the reduced-budget "
                         "replication of README 'Results' (10 seeds, CPU-sized budgets); quick: minutes on a laptop")
+    p.add_argument("--columns", default="all", choices=["all", "pairs"],
+                   help="with --protocol: 'pairs' runs only each task's (base, H-variant) pairs, the extra columns later")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="runs at a time (default: the cores)")
     p.add_argument("--backend", default="local", choices=["local", "ray"])
     p.add_argument("--ray-address", default=None, help="address of a running Ray cluster (default: start a local one)")
@@ -716,7 +722,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return run_tuning(h_algos, tasks, passthrough, Path(ns.out) / "tune", ns.workers, ns.backend,
                           ns.ray_address, Path(ns.entry), argv, base_knobs=parse_knobs(ns.tune_base))
     if ns.protocol:
-        jobs, notes = protocol_jobs(ns.protocol, seeds, passthrough, algos, tasks)
+        jobs, notes = protocol_jobs(ns.protocol, seeds, passthrough, algos, tasks, columns=ns.columns)
         if ablations:
             jobs = _dedupe(jobs + [Job(j.algo, j.task, j.seed, tag, j.flags + extra) for j in jobs
                                    for ab in ablations for tag, extra in ablation_variants(j.algo, ab)])

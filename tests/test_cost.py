@@ -32,3 +32,12 @@ def test_dry_run_prints_each_run_with_its_estimate(capsys, monkeypatch):
     runs = [ln for ln in out if "--algo dqn" in ln]
     assert len(runs) == 10 and all(ln.endswith("# ~0.03 CPU-h") for ln in runs)   # 50k x 2 ms + 21 x 10 x 0.1 s
     assert any(ln.startswith("estimated CPU time: 0.3 CPU-hours for 10 runs") for ln in out)
+
+
+def test_columns_pairs_leaves_the_extra_columns_for_later():
+    from protocol.grid import protocol_jobs
+    pairs, _ = protocol_jobs("small", (0,), (), columns="pairs")
+    every, _ = protocol_jobs("small", (0,), ())
+    assert {(j.task, j.method) for j in pairs} < {(j.task, j.method) for j in every}
+    assert not any(j.tag or j.algo in ("pbrs-ppo", "rnd-ppo") for j in pairs)
+    assert ("CartPole-v1", "h-dqn+hp-only") in {(j.task, j.method) for j in every}
