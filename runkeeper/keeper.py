@@ -28,26 +28,44 @@ Box2D and procgen envs cannot: their episodes restart, seeded with ``seed + step
 from __future__ import annotations
 
 import dataclasses
+import errno
 import math
 import signal
 import sys
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 import torch
 import torch.nn as nn
 
-from hp_hr.potential import vector_phi
+from hp_hr.potential import PredicateError, vector_phi
 from runkeeper.audit import Audit
 from runkeeper.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_output_dir, env_state,
                                   load_checkpoint, rng_state, save_checkpoint, set_env_state, set_rng_state)
-from runkeeper.cli import UsageError
-from runkeeper.runlog import Run
+from runkeeper.cli import ALIASES, UsageError, same_setting
+from runkeeper.files import FolderBusy, FolderLock, remove_stale_temporaries
+from runkeeper.runlog import Run, folder_state, run_dir
 
 CHECKPOINT_FORMAT = 2
 #: arguments a continuation may change: they alter nothing that is computed
 RESUME_FREE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "out", "audit", "audit_records")
 LOG_BYTES = 64 * 2 ** 20
+#: what stops a run during training and marks it failed (summary.json, exit 1): a non-finite number,
+#: predicates that break their contract after the first observation, a disk that fills up
+RUN_FAILURES = (NonFiniteError, PredicateError, OSError)
+
+
+def failure_text(exc: BaseException, step: int) -> str:
+    """One line for the reason of a failed run (summary.json's ``reason``)."""
+    if isinstance(exc, NonFiniteError):
+        return str(exc)
+    if isinstance(exc, OSError):
+        if exc.errno == errno.ENOSPC:
+            return f"no space left on the disk (OSError errno 28) at step {step}"
+        where = f" ({exc.filename})" if exc.filename else ""
+        return f"{type(exc).__name__}: {exc.strerror or exc}{where} at step {step}"
+    return f"{exc} (at step {step})"
 
 
 def part_bytes(part: Any, total_steps: int) -> int:
@@ -73,8 +91,25 @@ class Keeper:
             check_output_dir(args.out, (2 * needed if args.checkpoint_every > 0 else 0) + LOG_BYTES)
         except OSError as exc:                                    # PermissionError included
             raise UsageError(str(exc)) from None
-        self.run = Run(args, task, metrics=metrics)
-        self.audit = Audit(args, self.run.dir, task, envs, hook, resume=self.run.resuming, candidates=candidates)
+        # the run folder: read first (a finished or failed run is refused, nothing is touched), then
+        # locked against a second process, read again, and a continuation's settings compared with
+        # the checkpoint's; only then does the Run delete old files and write config.json
+        folder = run_dir(args.out, task.name, args.algo, args.seed, getattr(args, "tag", ""))
+        folder_state(folder, args)
+        try:
+            self.lock = FolderLock(folder)
+        except FolderBusy as exc:
+            raise UsageError(f"--out: {exc}; wait for that run to end or stop it (a lock whose process is "
+                             "gone is taken over)") from None
+        try:
+            resuming = folder_state(folder, args)
+            self._ckpt = self._read_checkpoint(folder) if resuming else None
+            remove_stale_temporaries(folder)                      # left by a process killed mid-write
+            self.run = Run(args, task, metrics=metrics, resuming=resuming)
+            self.audit = Audit(args, self.run.dir, task, envs, hook, resume=resuming, candidates=candidates)
+        except BaseException:
+            self.lock.release()
+            raise
         self.every = int(args.checkpoint_every)
         self.next_save = self.every if self.every > 0 else math.inf
         self.saved_step: int | None = None
@@ -152,26 +187,40 @@ class Keeper:
             self.envs.close()
             raise SystemExit(128 + self.flag.signum)
 
-    def resume(self) -> dict:
-        """Load checkpoint.pt into every part, generator, env and log; return the loop variables saved
-        with it (and ``step``).  Where the envs cannot be restored, their episodes restart and the
-        returned ``obs``, ``info`` and ``phi_s`` are the new episodes' first."""
-        path = self.run.dir / "checkpoint.pt"
+    def _read_checkpoint(self, folder: Path) -> dict:
+        """checkpoint.pt, read and compared with this run's arguments before anything is written."""
+        path = folder / "checkpoint.pt"
         try:      # to the CPU, where RNG states must be; each part's load_state_dict moves it to its device
-            ckpt = load_checkpoint(self.run.dir, "cpu")
+            ckpt = load_checkpoint(folder, "cpu")
         except Exception as exc:                          # noqa: BLE001 -- a truncated or foreign file
             raise UsageError(f"--resume: {path} cannot be read ({type(exc).__name__}); start over with --fresh") from None
-        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or not isinstance(ckpt.get("args"), dict):
             raise UsageError(f"--resume: {path} was written by another version of this code (checkpoint "
                              "format differs); start over with --fresh")
-        mine, saved = self._fingerprint(self.args), ckpt["args"]
-        defaults = {f.name: f.default for f in dataclasses.fields(self.args)}
-        # an argument the checkpoint does not know (added to the code since) must be at its default
-        diff = sorted(k for k in mine if mine[k] != saved.get(k, defaults.get(k)))
+        diff = self.differing_settings(self.args, ckpt["args"])
         if diff:
-            flags = ", ".join(f"--{k.replace('_', '-')} {saved.get(k)!r} (now {mine[k]!r})" for k in diff)
-            raise UsageError(f"--resume: the checkpoint in {self.run.dir} was made with {flags}; use the same "
+            flags = ", ".join(f"--{k.replace('_', '-')} {old!r} (now {new!r})" for k, old, new in diff)
+            raise UsageError(f"--resume: the checkpoint in {folder} was made with {flags}; use the same "
                              "arguments, or --fresh to start over")
+        return ckpt
+
+    @classmethod
+    def differing_settings(cls, args, saved: dict) -> list[tuple[str, object, object]]:
+        """(name, saved, now) for each argument outside ``RESUME_FREE`` that differs from a checkpoint's.
+        Names a checkpoint may hold from before a rename (SAC's ``lr``) are read under the new name; an
+        argument the checkpoint does not know (added to the code since) must be at its default."""
+        mine = cls._fingerprint(args)
+        saved = {ALIASES.get(k, k): v for k, v in saved.items()}
+        defaults = {f.name: f.default for f in dataclasses.fields(args)}
+        return [(k, saved.get(k, defaults.get(k)), mine[k]) for k in sorted(mine)
+                if not same_setting(k, saved.get(k, defaults.get(k)), mine[k])]
+
+    def resume(self) -> dict:
+        """Load checkpoint.pt (read and checked when the Keeper was made) into every part, generator,
+        env and log; return the loop variables saved with it (and ``step``).  Where the envs cannot be
+        restored, their episodes restart and the returned ``obs``, ``info`` and ``phi_s`` are the new
+        episodes' first."""
+        ckpt, self._ckpt = self._ckpt, None
         for k, part in self.parts.items():
             part.load_state_dict(ckpt["parts"][k])
         for k, g in self.rngs.items():
@@ -203,14 +252,23 @@ class Keeper:
         self.run.final_evaluate(step, policy, beta)
         return {**self.run.finish(step, **extra), "run_dir": str(self.run.dir)}
 
-    def fail(self, exc: NonFiniteError, step: int, **extra) -> dict:
-        """Stop on a non-finite quantity: summary.json says failed (naming it and the step); the last
-        good checkpoint stays."""
+    def fail(self, exc: BaseException, step: int, **extra) -> dict:
+        """Stop on one of ``RUN_FAILURES``: summary.json says failed (naming the reason and the step)
+        if it can still be written; the last good checkpoint stays.  One line on stderr."""
+        what = failure_text(exc, step)
+        summary = self.run.finish(step, status="failed", reason=what, **extra)
+        marked = "summary.json marks it failed" if self.run.summary_written else \
+            "summary.json could not be written either"
         kept = (f"the last good checkpoint (step {self.saved_step}) stays in {self.run.dir}"
                 if self.saved_step is not None else "no checkpoint was written before it")
-        print(f"run.py: error: {exc}; the run stopped and summary.json marks it failed; {kept}", file=sys.stderr)
-        return {**self.run.finish(step, status="failed", reason=str(exc), **extra), "run_dir": str(self.run.dir)}
+        print(f"run.py: error: {what}; the run stopped and {marked}; {kept}", file=sys.stderr)
+        return {**summary, "run_dir": str(self.run.dir)}
 
     def close(self) -> None:
+        """Restore the signal handlers, close the audit trail, give the folder's lock back (twice: no-op)."""
         self.flag.restore()
-        self.audit.close()
+        try:
+            self.audit.close()
+        except OSError:                                   # its last bytes on a full disk: a bounded sample
+            pass
+        self.lock.release()

@@ -124,6 +124,38 @@ class EarlyStopper:
         return step - self.best_step >= self.patience
 
 
+RUN_FILES = ("evals.csv", "train.csv", "summary.json", "audit.jsonl", "checkpoint.pt")
+
+
+def folder_state(folder: Path, args: Any) -> bool:
+    """Whether a run in ``folder`` continues from its checkpoint (True) or starts (False); reads, never
+    writes.  A folder whose run ended (summary.json: finished, failed or unreadable) is refused unless
+    ``--fresh`` says to start over, so that a finished run is never replaced by accident; ``--resume``
+    without a checkpoint is refused.  Raises ``UsageError`` with one line naming the folder."""
+    from runkeeper.checkpoint import CHECKPOINT_FILE
+    from runkeeper.cli import UsageError
+    folder = Path(folder)
+    fresh = bool(getattr(args, "fresh", False))
+    summary_path = folder / "summary.json"
+    if summary_path.exists() and not fresh:
+        try:
+            status = json.loads(summary_path.read_text())
+            status = status.get("status", "unknown") if isinstance(status, dict) else "unreadable"
+        except (OSError, ValueError):
+            status = "unreadable"
+        if status == "finished":
+            raise UsageError(f"--out: {folder} holds a finished run (summary.json); pass --fresh to start it "
+                             "over, or choose another --out or --tag")
+        kept = "; its last good checkpoint is kept" if (folder / CHECKPOINT_FILE).exists() else ""
+        raise UsageError(f"--out: {folder} holds a run that ended with status {status!r} (see its "
+                         f"summary.json{kept}); pass --fresh to start over")
+    # a checkpoint without summary.json is an interrupted run: continue it unless --fresh
+    resuming = (folder / CHECKPOINT_FILE).is_file() and not fresh
+    if getattr(args, "resume", False) and not resuming:
+        raise UsageError(f"--resume: {folder} has no checkpoint to resume from")
+    return resuming
+
+
 class Run:
     """The lifecycle of one training run: folder, logs, evaluation, early stopping, summary.
 
@@ -133,33 +165,16 @@ class Run:
     losses, and ``finish(step)`` at the end.  ``should_stop`` turns True when early stopping fires.
     """
 
-    def __init__(self, args: Any, task, metrics: Sequence[str] = ()):
+    def __init__(self, args: Any, task, metrics: Sequence[str] = (), resuming: bool | None = None):
         self.args = args
         self.task = task
         self.total = int(args.total_steps)
         self.dir = run_dir(args.out, task.name, args.algo, args.seed, getattr(args, "tag", ""))
+        # the Keeper decides (and checks the checkpoint) before it creates the Run; alone, the Run decides
+        self.resuming = folder_state(self.dir, args) if resuming is None else resuming
         self.dir.mkdir(parents=True, exist_ok=True)
-        from runkeeper.checkpoint import CHECKPOINT_FILE
-        fresh = getattr(args, "fresh", False)
-        summary_path = self.dir / "summary.json"
-        if summary_path.exists() and not fresh:
-            try:
-                status = json.loads(summary_path.read_text()).get("status", "unknown")
-            except (OSError, ValueError):
-                status = "unreadable"
-            if status != "finished":
-                from runkeeper.cli import UsageError
-                raise UsageError(f"--out: {self.dir} holds a run that ended with status {status!r} (see its "
-                                 "summary.json; its last good checkpoint is kept); pass --fresh to start over")
-            print(f"note: {self.dir} held a finished run; starting it over", file=sys.stderr)
-            fresh = True
-        # a checkpoint without summary.json is an interrupted run: continue it unless --fresh
-        self.resuming = (self.dir / CHECKPOINT_FILE).exists() and not fresh
-        if getattr(args, "resume", False) and not self.resuming:
-            from runkeeper.cli import UsageError
-            raise UsageError(f"--resume: {self.dir} has no checkpoint to resume from")
-        if not self.resuming:
-            for name in ("evals.csv", "train.csv", "summary.json", "audit.jsonl", CHECKPOINT_FILE):
+        if not self.resuming:               # only now, with every input checked: the old files go
+            for name in RUN_FILES:
                 (self.dir / name).unlink(missing_ok=True)
         config = {"args": dataclasses.asdict(args) if dataclasses.is_dataclass(args) else vars(args),
                   "task": {"name": task.name, "gym_id": task.gym_id, "domain": task.domain,
@@ -178,6 +193,7 @@ class Run:
         self.stopper = EarlyStopper(max(1, int(args.patience_frac * self.total))) if args.early_stop else None
         self.should_stop = False
         self.early_stopped = False
+        self.summary_written = False
         self._eval_envs = None
         self._ep_ret: np.ndarray | None = None
         self._ep_len: np.ndarray | None = None
@@ -302,7 +318,10 @@ class Run:
 
     # ---- the end ---------------------------------------------------------------------------
     def finish(self, step: int, status: str = "finished", reason: str = "", **extra: Any) -> dict:
-        """Close the logs and write summary.json atomically (the mark of a finished run)."""
+        """Close the logs and write summary.json atomically (the mark of a finished run).
+
+        For a failed run, an error writing the logs' last bytes or summary.json itself (a full disk)
+        is not raised: ``summary_written`` then says False and the caller says so."""
         wall = self.elapsed()
         self._progress(step, force=True)
         evals = [m for _, m in self.eval_history]
@@ -310,11 +329,28 @@ class Run:
                    "budget": self.total, "budget_used": int(step), "early_stopped": self.early_stopped,
                    "wall_s": round(wall, 3), "evaluations": len(evals), "algo": self.args.algo,
                    "task": self.task.name, "seed": self.args.seed, **extra}
-        self.evals.close()
-        self.train.close()
+        strict = status == "finished"
+        self.close(strict)
+        try:
+            write_json_atomic(self.dir / "summary.json", summary)
+            self.summary_written = True
+        except OSError:
+            self.summary_written = False
+            if strict:
+                raise
+        return summary
+
+    def close(self, strict: bool = True) -> None:
+        """Close the logs, the evaluation envs and the progress bar (again: nothing happens).  With
+        ``strict`` False an error flushing a log (a full disk) is ignored: the run is failing already."""
+        for log in (self.evals, self.train):
+            try:
+                log.close()
+            except OSError:
+                if strict:
+                    raise
         if self._eval_envs is not None:
             self._eval_envs.close()
+            self._eval_envs = None
         if self.bar is not None:
             self.bar.close()
-        write_json_atomic(self.dir / "summary.json", summary)
-        return summary
