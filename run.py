@@ -28,13 +28,25 @@ def usage_exit(message: str) -> NoReturn:
     sys.exit(2)
 
 
-def _epilog() -> str:
+def _epilog(grid_flags: bool = False) -> str:
+    """The algorithms and tasks; without --algo also the grid, report and explain flags."""
     from predicates.registry import all_tasks
-    lines = ["algorithms: " + " ".join(ALGOS), "", "tasks:"]
+    lines = ["algorithms: " + " ".join(ALGOS),
+             "  run.py --algo ALGO --help lists that algorithm's own flags (e.g. --learning-rate, --gamma)", "", "tasks:"]
     for name, t in all_tasks().items():
         lines.append(f"  {name:<26} {t.action:<10} budget {t.budget:>9,} steps  algos: {' '.join(t.algos)}"
                      + (f"  [{t.note}]" if t.note else ""))
-    lines.append("  (any other gymnasium id also runs, with Phi = 0)")
+    lines.append("  (any other registered gymnasium id with array observations also runs, with Phi = 0;"
+                 " MiniGrid ids get the full-grid RGB view)")
+    if grid_flags:
+        from protocol.grid import _parser
+        lines += ["", "grids of runs, the protocol and the report (--algo a,b or --seeds, --protocol, --report;"
+                  " any other flag is passed to every run):"]
+        for action in _parser()._actions:
+            if action.option_strings and action.help not in (None, argparse.SUPPRESS) and "-h" not in action.option_strings:
+                lines.append(f"  {', '.join(action.option_strings):<22} {action.help}")
+        lines += ["", "the audit trail in words (Sec. III-D):",
+                  "  --explain RUN_DIR [--step N | --last K]"]
     return "\n".join(lines)
 
 
@@ -57,6 +69,7 @@ def load_algorithm(name: str):
 def explain_main(argv: list[str]) -> int:
     """``run.py --explain RUN_DIR [--step N | --last K]``: the audit trail in words (Sec. III-D)."""
     from runkeeper.audit import explain
+    from runkeeper.cli import UsageError
     parser = argparse.ArgumentParser(prog="run.py --explain")
     parser.add_argument("--explain", required=True, metavar="RUN_DIR", help="a run folder with audit.jsonl")
     group = parser.add_mutually_exclusive_group()
@@ -67,7 +80,7 @@ def explain_main(argv: list[str]) -> int:
         usage_exit(f"--last: must be a positive number of records, got {ns.last}")
     try:
         lines = explain(ns.explain, step=ns.step, last=ns.last)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, UsageError) as exc:
         usage_exit(str(exc))
     print("\n".join(lines))
     return 0
@@ -124,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     if not known.algo:
         parser = argparse.ArgumentParser(
             prog="run.py", description="HP/HR reference implementation (see README.md).",
-            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_epilog())
+            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_epilog(grid_flags=True))
         add_dataclass_args(parser, CommonArgs)
         if any(a in ("-h", "--help") for a in argv):
             parser.print_help()
@@ -141,24 +154,30 @@ def main(argv: list[str] | None = None) -> int:
     if not args.env:
         usage_exit("--env is required; see --help for the tasks")
     from predicates.registry import TaskError, get_task
+    from runkeeper.cli import preflight
     try:
         task = resolve_task(args, get_task(args.env))
         args = resolve(args, task)
         if hasattr(module, "validate"):
             module.validate(args, task)
+        preflight(args, task)          # the env's spaces and psi on the first observation, before any file
     except (TaskError, UsageError) as exc:
         usage_exit(str(exc))
-    from hp_hr.potential import PredicateError
     try:
         summary = module.train(args, task)
-    except (UsageError, PredicateError) as exc:   # refused at start, or predicates that break Sec. III-B
+    except UsageError as exc:          # refused at start (the run folder, the checkpoint, --out)
         usage_exit(str(exc))
-    folder = summary.get("run_dir", "")
+    except OSError as exc:             # a full disk outside the loop's guard (closing the last logs)
+        print(f"run.py: error: {exc.strerror or exc} ({type(exc).__name__} errno {exc.errno}); the run "
+              "stopped", file=sys.stderr)
+        return 1
+    if summary.get("status") != "finished":
+        return 1                       # the Keeper has said why, in one line
     score = summary["final_score"]
     score = f"{score:.2f}" if isinstance(score, float) else str(score)
     print(f"{args.algo} on {task.name}, seed {args.seed}: final score {score} "
-          f"after {summary['budget_used']} steps ({summary['wall_s']:.1f} s); run folder: {folder}")
-    return 0 if summary.get("status") == "finished" else 1
+          f"after {summary['budget_used']} steps ({summary['wall_s']:.1f} s); run folder: {summary.get('run_dir', '')}")
+    return 0
 
 
 if __name__ == "__main__":

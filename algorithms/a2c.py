@@ -42,10 +42,9 @@ from hp_hr.prior import kl_biased_vs_base
 from hp_hr.schedules import beta_schedule
 from hp_hr.sir import sir_select
 from hp_hr.subscores import soft_advantage
-from runkeeper.checkpoint import NonFiniteError
 from runkeeper.cli import CommonArgs, UsageError, arg
 from runkeeper.envs import env_action, final_info_field, make_vector_env, obs_tensor, real_next_obs
-from runkeeper.keeper import Keeper
+from runkeeper.keeper import RUN_FAILURES, Keeper
 from runkeeper.networks import ActorCritic
 from runkeeper.seeding import seed_everything
 
@@ -246,7 +245,7 @@ def train(args: Args, task) -> dict:
             keeper.check_parameters(global_step)
             keeper.maybe_save(global_step, update=update, obs=obs, info=info, phi_s=phi_s, window=list(window))
         summary = keeper.finish(global_step, policy)  # not in Alg. 2: the final policy's evaluation
-    except NonFiniteError as exc:                     # not in Alg. 2: stop, mark the run failed
+    except RUN_FAILURES as exc:                  # not in Alg. 2: stop, mark the run failed
         summary = keeper.fail(exc, global_step)
     finally:
         keeper.close()

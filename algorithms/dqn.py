@@ -68,10 +68,9 @@ from hp_hr.hooks import PriorHook
 from hp_hr.potential import final_info_field, next_potential, shaped_reward, vector_phi
 from hp_hr.prior import kl_biased_vs_base
 from hp_hr.schedules import beta_schedule, epsilon_schedule, tau_schedule
-from runkeeper.checkpoint import NonFiniteError
 from runkeeper.cli import CommonArgs, UsageError, arg
 from runkeeper.envs import make_vector_env, real_next_obs
-from runkeeper.keeper import Keeper
+from runkeeper.keeper import RUN_FAILURES, Keeper
 from runkeeper.networks import encoder, layer_init
 from runkeeper.replay import ReplayBuffer
 from runkeeper.seeding import seed_everything
@@ -173,8 +172,6 @@ def validate(args: Args, task) -> None:
         raise UsageError(f"--start-e/--end-e: epsilon must lie in [0, 1], got {args.start_e}, {args.end_e}")
     if args.tau_start <= 0 or args.tau_end <= 0:
         raise UsageError(f"--tau-start/--tau-end: the Boltzmann temperature must be > 0, got {args.tau_start}, {args.tau_end}")
-    if not 0 <= args.gamma <= 1:
-        raise UsageError(f"--gamma: expected a discount in [0, 1], got {args.gamma}")
 
 
 # =============================================================================================
@@ -322,7 +319,7 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
         summary = keeper.finish(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps,
                                                                           args.beta_anneal),
                                 replay_mb=round(rb.nbytes / 2 ** 20, 1))
-    except NonFiniteError as exc:                                # not in Alg. 1: stop, mark the run failed
+    except RUN_FAILURES as exc:                             # not in Alg. 1: stop, mark the run failed
         summary = keeper.fail(exc, global_step, replay_mb=round(rb.nbytes / 2 ** 20, 1))
     finally:
         keeper.close()

@@ -33,10 +33,9 @@ import torch.nn as nn
 
 from hp_hr.prior import RunningNorm
 from hp_hr.schedules import rnd_weight_schedule
-from runkeeper.checkpoint import NonFiniteError
 from runkeeper.cli import CommonArgs, UsageError, arg
 from runkeeper.envs import env_action, make_vector_env, obs_tensor, real_next_obs
-from runkeeper.keeper import Keeper
+from runkeeper.keeper import RUN_FAILURES, Keeper
 from runkeeper.networks import ActorCritic, layer_init
 from runkeeper.seeding import seed_everything
 
@@ -302,7 +301,7 @@ def train(args: Args, task) -> dict:
             keeper.check_parameters(global_step)
             keeper.maybe_save(global_step, update=update, obs=obs, info=info, int_return=int_return.copy())
         summary = keeper.finish(global_step, policy)   # not in RND-PPO: the final policy's evaluation
-    except NonFiniteError as exc:                      # not in RND-PPO: stop, mark the run failed
+    except RUN_FAILURES as exc:                   # not in RND-PPO: stop, mark the run failed
         summary = keeper.fail(exc, global_step)
     finally:
         keeper.close()

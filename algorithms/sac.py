@@ -62,10 +62,9 @@ from hp_hr.hooks import PriorHook
 from hp_hr.potential import final_info_field, next_potential, shaped_reward, vector_phi
 from hp_hr.schedules import beta_schedule
 from hp_hr.sir import sir_select
-from runkeeper.checkpoint import NonFiniteError
 from runkeeper.cli import CommonArgs, UsageError, arg
 from runkeeper.envs import make_vector_env, real_next_obs
-from runkeeper.keeper import Keeper
+from runkeeper.keeper import RUN_FAILURES, Keeper
 from runkeeper.networks import encoder
 from runkeeper.replay import ReplayBuffer
 from runkeeper.seeding import seed_everything
@@ -77,7 +76,8 @@ from runkeeper.seeding import seed_everything
 
 @dataclass
 class Args(CommonArgs):
-    lr: float = arg(3e-4, "Adam learning rate of actor, critics and temperature (Sec. IV-D)")
+    learning_rate: float = arg(3e-4, "Adam learning rate of actor, critics and temperature (Sec. IV-D); "
+                               "also --lr", aliases=("--lr",))
     buffer_size: int = arg(1_000_000, "replay capacity in transitions (Sec. IV-D)")
     batch_size: int = arg(256, "minibatch size (Sec. IV-D)")
     gamma: float = arg(0.99, "discount factor (Sec. IV-D)")
@@ -107,12 +107,6 @@ def validate(args: Args, task) -> None:
         raise UsageError(f"--buffer-size: must hold at least one batch ({args.batch_size}), got {args.buffer_size}")
     if args.learning_starts < 0:
         raise UsageError(f"--learning-starts: must be >= 0, got {args.learning_starts}")
-    if not 0.0 < args.tau <= 1.0:
-        raise UsageError(f"--tau: expected a fraction in (0, 1], got {args.tau}")
-    if not 0.0 <= args.gamma <= 1.0:
-        raise UsageError(f"--gamma: expected a value in [0, 1], got {args.gamma}")
-    if args.alpha_init <= 0 or args.lr <= 0:
-        raise UsageError("--alpha-init and --lr: must be > 0")
 
 
 # =============================================================================================
@@ -256,11 +250,11 @@ def train(args: Args, task) -> dict:
     qf = TwinQ(obs_dim, act_dim).to(device)                         # Q1, Q2
     qf_target = TwinQ(obs_dim, act_dim).to(device)                  # Q1', Q2'
     qf_target.load_state_dict(qf.state_dict())
-    q_optim = torch.optim.Adam(qf.parameters(), lr=args.lr, fused=True)        # fused: one kernel, same rule
-    actor_optim = torch.optim.Adam(actor.parameters(), lr=args.lr, fused=True)
+    q_optim = torch.optim.Adam(qf.parameters(), lr=args.learning_rate, fused=True)        # fused: one kernel, same rule
+    actor_optim = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, fused=True)
     target_entropy = -float(act_dim)                                # Sec. IV-D: auto-tuned alpha
     temp = Temperature(args.alpha_init, args.autotune).to(device)
-    alpha_optim = torch.optim.Adam([temp.log_alpha], lr=args.lr, foreach=True) if args.autotune else None
+    alpha_optim = torch.optim.Adam([temp.log_alpha], lr=args.learning_rate, foreach=True) if args.autotune else None
     alpha = temp.alpha
     # the hook exists only when the prior is on, so that h-sac --beta0 0 runs SAC's exact operations
     hook = PriorHook(args, obs_space, act_space, args.device) if args.beta0 > 0 else None
@@ -400,7 +394,7 @@ def train(args: Args, task) -> dict:
             keeper.maybe_evaluate(global_step, policy, beta_t)
         summary = keeper.finish(global_step, policy, beta_schedule(args.beta0, global_step, args.total_steps,
                                                                    args.beta_anneal))
-    except NonFiniteError as exc:                                    # not in the pseudocode: mark the run failed
+    except RUN_FAILURES as exc:                                 # not in the pseudocode: mark the run failed
         summary = keeper.fail(exc, global_step)
     finally:
         keeper.close()

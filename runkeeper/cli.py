@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
+import re
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from hp_hr.potential import check_simplex
 from hp_hr.prior import prior_weights
@@ -23,6 +26,67 @@ class UsageError(ValueError):
 def arg(default, help: str, **kw):
     """A dataclass field with a one-line help text."""
     return field(default=default, metadata={"help": help, **kw})
+
+
+#: old argument names still accepted, and read under the new name from old checkpoints and configs
+#: (SAC's --lr is --learning-rate, as in every other algorithm)
+ALIASES = {"lr": "learning_rate"}
+
+#: the range of every float argument (any algorithm's), checked after the defaults are filled in:
+#: name -> (low, high, low included, high included); every float argument must also be finite
+RANGES = {
+    "lam": (0.0, math.inf, True, False), "beta0": (0.0, math.inf, True, False),
+    "eta": (0.0, math.inf, True, False), "kappa": (0.0, math.inf, True, False),
+    "gamma": (0.0, 1.0, True, True), "int_gamma": (0.0, 1.0, True, True), "gae_lambda": (0.0, 1.0, True, True),
+    "learning_rate": (0.0, math.inf, False, False), "adam_eps": (0.0, math.inf, False, False),
+    "clip_coef": (0.0, math.inf, False, False), "max_grad_norm": (0.0, math.inf, False, False),
+    "ent_coef": (0.0, math.inf, True, False), "vf_coef": (0.0, math.inf, True, False),
+    "weight_decay": (0.0, math.inf, True, False), "adam_beta1": (0.0, 1.0, True, False),
+    "adam_beta2": (0.0, 1.0, True, False), "int_coef": (0.0, math.inf, True, False),
+    "int_anneal": (0.0, 1.0, True, True), "obs_clip": (0.0, math.inf, False, False),
+    "alpha_init": (0.0, math.inf, False, False), "tau": (0.0, 1.0, False, True),
+}
+#: the most evaluation episodes a run may ask for: each is an env of its own, built at once
+MAX_EVAL_EPISODES = 1000
+#: seeds are numpy seeds (< 2**32), and evaluation uses seed + 10000 + k
+MAX_SEED = 2 ** 31 - 1
+TAG = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+=-]*")
+DEVICE = re.compile(r"(cpu|cuda)(:\d+)?")
+
+
+def _interval(low: float, high: float, low_in: bool, high_in: bool) -> str:
+    if high == math.inf:
+        return f"{'>=' if low_in else '>'} {low:g}"
+    return f"in {'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
+
+
+def check_values(args) -> None:
+    """Every float argument finite and inside its documented range (``RANGES``); one line naming the
+    flag otherwise.  A NaN slips through a plain comparison (``nan < 0`` is False), hence the test."""
+    for f in dataclasses.fields(args):
+        value = getattr(args, f.name)
+        if not isinstance(value, float) or not f.metadata.get("cli", True):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if not math.isfinite(value):
+            raise UsageError(f"{flag}: must be a finite number, got {value}")
+        if f.name in RANGES:
+            low, high, low_in, high_in = RANGES[f.name]
+            if not ((low <= value if low_in else low < value) and (value <= high if high_in else value < high)):
+                raise UsageError(f"{flag}: must be {_interval(*RANGES[f.name])}, got {value:g}")
+
+
+def same_setting(name: str, saved, now) -> bool:
+    """Whether a checkpoint's setting and this run's are the same; ``--predicates`` files are
+    compared as resolved paths (``./p.py:C`` and ``p.py:C`` are one file)."""
+    if name == "predicates" and isinstance(saved, str) and isinstance(now, str) and saved and now:
+        return _predicates_key(saved) == _predicates_key(now)
+    return saved == now
+
+
+def _predicates_key(spec: str) -> str:
+    where, sep, cls = spec.rpartition(":")
+    return f"{Path(where).resolve()}:{cls}" if sep and where.endswith(".py") else spec
 
 
 # The HP/HR strength each algorithm name implies (docs/design.md §1): H-variants switch both hooks on,
@@ -53,7 +117,7 @@ class CommonArgs:
     early_stop_after: float = arg(0.5, "early stopping is checked only after this fraction of the budget")
     out: str = arg("runs", "root folder of run folders: <out>/<task>/<algo>/seed<k>/")
     tag: str = arg("", "suffix of the algorithm folder (<algo>+<tag>), for ablations")
-    device: str = arg("cpu", "torch device: cpu or cuda")
+    device: str = arg("cpu", "torch device: cpu, cpu:0, cuda or cuda:N")
     threads: int = arg(1, "torch CPU threads (one is the steady choice on small machines)")
     quiet: bool = arg(False, "hide the progress bar")
     checkpoint_every: int = arg(100_000, "write checkpoint.pt every N agent steps (and on SIGTERM/SIGINT); 0: never")
@@ -92,6 +156,12 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
         args.beta0 = beta_d
     if args.lam is None:
         args.lam = lam_d
+    check_values(args)
+    if not 0 <= args.seed <= MAX_SEED:
+        raise UsageError(f"--seed: must be between 0 and {MAX_SEED}, got {args.seed}")
+    if args.tag and (not TAG.fullmatch(args.tag) or ".." in args.tag):
+        raise UsageError(f"--tag: {args.tag!r} is not a plain name (letters, digits and _ . + = -, no '..', "
+                         "no path separator); it names the folder <algo>+<tag>")
     if args.beta0 < 0:
         raise UsageError(f"--beta0: must be >= 0 (it scales a prior that is annealed to 0), got {args.beta0}")
     if args.beta0 > 0 and beta_d == 0.0:
@@ -110,8 +180,9 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
         raise UsageError(f"--eval-every: must be positive, got {args.eval_every}")
     if args.eval_episodes is None:
         args.eval_episodes = task.eval_episodes
-    if args.eval_episodes <= 0:
-        raise UsageError(f"--eval-episodes: must be positive, got {args.eval_episodes}")
+    if not 0 < args.eval_episodes <= MAX_EVAL_EPISODES:
+        raise UsageError(f"--eval-episodes: must be between 1 and {MAX_EVAL_EPISODES} (one env is built per "
+                         f"episode), got {args.eval_episodes}")
     if not 0 < args.patience_frac <= 1 or not 0 <= args.early_stop_after <= 1:
         raise UsageError(f"--patience-frac/--early-stop-after: expected fractions in (0, 1] and [0, 1], got "
                          f"{args.patience_frac} and {args.early_stop_after}")
@@ -137,12 +208,18 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
         raise
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if not DEVICE.fullmatch(args.device):
+        raise UsageError(f"--device: expected cpu, cpu:0, cuda or cuda:N, got {args.device!r}")
+    if args.device.startswith("cpu:") and args.device != "cpu:0":
+        raise UsageError(f"--device {args.device}: torch has one CPU device, cpu:0 (--threads sets the cores)")
     if args.device.startswith("cuda"):
         import torch
         if not torch.cuda.is_available():
-            raise UsageError("--device cuda: no CUDA device is visible to torch; use --device cpu")
-    elif args.device != "cpu":
-        raise UsageError(f"--device: expected cpu or cuda, got {args.device!r}")
+            raise UsageError(f"--device {args.device}: no CUDA device is visible to torch; use --device cpu")
+        index = int(args.device.partition(":")[2] or 0)
+        if index >= torch.cuda.device_count():
+            raise UsageError(f"--device {args.device}: torch sees {torch.cuda.device_count()} CUDA device(s), "
+                             f"cuda:0 to cuda:{torch.cuda.device_count() - 1}")
     return args
 
 
@@ -157,14 +234,52 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls, skip: tuple[str, ..
         if typing.get_origin(typ) is typing.Union:
             typ = next(t for t in typing.get_args(typ) if t is not type(None))
         help_ = f.metadata.get("help", "")
+        names = (flag, *f.metadata.get("aliases", ()))           # e.g. SAC's old --lr
         if typ is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
+            parser.add_argument(*names, dest=f.name, action=argparse.BooleanOptionalAction, default=f.default,
+                                help=help_)
         else:
-            parser.add_argument(flag, type=typ, default=f.default, help=help_ + " (default: %(default)s)",
-                                metavar=typ.__name__.upper())
+            parser.add_argument(*names, dest=f.name, type=typ, default=f.default,
+                                help=help_ + " (default: %(default)s)", metavar=typ.__name__.upper())
 
 
 def from_namespace(cls, ns: argparse.Namespace):
     names = {f.name for f in dataclasses.fields(cls)}
     return cls(**{k: v for k, v in vars(ns).items() if k in names})
 
+
+
+def preflight(args: CommonArgs, task) -> None:
+    """What can be checked of the env before any file is written (run.py calls it before training):
+    one training env, built as the run builds its own and reset with the run's seed, so that the
+    predicate wrapper checks psi on the first observation (Sec. III-B: J values in [0, 1]); then its
+    spaces against what the learners take (arrays in, discrete or box actions out).  ``UsageError``
+    with one line otherwise.  It draws nothing from the global generators the run seeds afterwards."""
+    import gymnasium as gym
+    from gymnasium import spaces
+
+    from hp_hr.potential import PredicateError
+    try:
+        env = task.make_env(train=True, alpha=args.alpha_v)
+    except (ImportError, gym.error.DependencyNotInstalled) as exc:
+        name = getattr(exc, "name", None) or str(exc).split("\n")[0]
+        raise UsageError(f"--env {task.name}: the optional dependency {name!r} is missing; "
+                         "pip install -r requirements.txt") from None
+    try:
+        obs, act = env.observation_space, env.action_space
+        if not isinstance(obs, spaces.Box):
+            raise UsageError(f"--env {task.name}: its observations are {type(obs).__name__} ({obs}), not an array "
+                             "(a gymnasium Box), and the networks of Sec. IV-D take arrays; wrap the env (e.g. "
+                             "gymnasium's FlattenObservation) or choose another task")
+        if not isinstance(act, (spaces.Discrete, spaces.Box)):
+            raise UsageError(f"--env {task.name}: its actions are {type(act).__name__} ({act}); the learners act "
+                             "in Discrete or Box action spaces only")
+        if task.network == "cnn" and (len(obs.shape) != 3 or min(obs.shape[:2]) < 36):
+            raise UsageError(f"--env {task.name}: the CNN of Sec. IV-D needs images of at least 36x36 pixels "
+                             f"(height, width, channels), got shape {obs.shape}")
+        try:
+            env.reset(seed=args.seed)
+        except PredicateError as exc:
+            raise UsageError(f"{exc} (first observation, seed {args.seed})") from None
+    finally:
+        env.close()
