@@ -96,6 +96,15 @@ class PredicateWrapper(gym.Wrapper):
         self._psi_shape = (n,)
 
     def _annotate(self, obs: Any, info: dict, action: Any = None, stepped: bool = False) -> dict:
+        try:
+            return self._annotated(obs, info, action, stepped)
+        except PredicateError:
+            raise
+        except Exception as exc:         # a user's predicate that raises, or returns text: one clear error
+            raise PredicateError(f"predicates {type(self.predicates).__name__}: evaluating them raised "
+                                 f"{type(exc).__name__}: {exc}") from exc
+
+    def _annotated(self, obs: Any, info: dict, action: Any, stepped: bool) -> dict:
         info = dict(info)
         psi = np.asarray(self.predicates.psi(self.env, obs, info), dtype=np.float64)
         # the range check on a Python list: a few J values, where numpy's per-call cost dominates
@@ -125,13 +134,20 @@ class PredicateWrapper(gym.Wrapper):
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        self.predicates.reset(self.env, obs, info)
+        self._call(self.predicates.reset, obs, info)
         return obs, self._annotate(obs, info)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self.predicates.observe_step(self.env, obs, info, action)
+        self._call(self.predicates.observe_step, obs, info, action)
         return obs, reward, terminated, truncated, self._annotate(obs, info, action, stepped=True)
+
+    def _call(self, method, *args) -> None:
+        try:
+            method(self.env, *args)
+        except Exception as exc:         # noqa: BLE001 -- a user's predicate code: name it, one line
+            raise PredicateError(f"predicates {type(self.predicates).__name__}: {method.__name__} raised "
+                                 f"{type(exc).__name__}: {exc}") from exc
 
 
 # --------------------------------------------------------------------------------------------
@@ -215,21 +231,35 @@ def load_predicates(spec: str) -> type[PredicateSet]:
     if ":" not in spec:
         raise ValueError(f"--predicates: expected FILE.py:CLASS or MODULE:CLASS, got {spec!r}")
     where, name = spec.rsplit(":", 1)
-    if where.endswith(".py"):
-        path = Path(where)
-        if not path.is_file():
-            raise ValueError(f"--predicates: no such file {where!r}")
-        mspec = importlib.util.spec_from_file_location(f"user_predicates_{path.stem}", path)
-        module = importlib.util.module_from_spec(mspec)
-        mspec.loader.exec_module(module)
-    else:
-        try:
+    try:
+        if where.endswith(".py"):
+            path = Path(where)
+            if not path.is_file():
+                raise ValueError(f"--predicates: no such file {where!r}")
+            mspec = importlib.util.spec_from_file_location(f"user_predicates_{path.stem}", path)
+            module = importlib.util.module_from_spec(mspec)
+            mspec.loader.exec_module(module)
+        else:
             module = importlib.import_module(where)
-        except ModuleNotFoundError as exc:
-            raise ValueError(f"--predicates: cannot import module {where!r} ({exc})") from None
+    except ValueError as exc:
+        if str(exc).startswith("--predicates"):
+            raise
+        raise ValueError(f"--predicates: {where} cannot be loaded: ValueError: {exc}") from None
+    except SyntaxError as exc:
+        raise ValueError(f"--predicates: {where} has a syntax error at line {exc.lineno}: {exc.msg}") from None
+    except ModuleNotFoundError as exc:
+        raise ValueError(f"--predicates: cannot import module {where!r} ({exc})") from None
+    except Exception as exc:             # noqa: BLE001 -- whatever the user's file raises on import
+        raise ValueError(f"--predicates: {where} cannot be loaded: {type(exc).__name__}: {exc}") from None
     cls = getattr(module, name, None)
     if not (isinstance(cls, type) and issubclass(cls, PredicateSet)):
         raise ValueError(f"--predicates: {name!r} in {where!r} is not a PredicateSet subclass")
     if not cls.names:
         raise ValueError(f"--predicates: {name} defines no predicate names (set the class attribute 'names')")
+    if not all(isinstance(n, str) for n in cls.names):
+        raise ValueError(f"--predicates: {name}.names must be strings, got {cls.names!r}")
+    try:
+        cls()
+    except Exception as exc:             # noqa: BLE001 -- the user's constructor
+        raise ValueError(f"--predicates: {name}() in {where!r} raised {type(exc).__name__}: {exc}") from None
     return cls
