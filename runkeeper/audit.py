@@ -206,24 +206,44 @@ class Audit:
 
 def read_audit(run_dir: str | Path) -> tuple[dict, list[dict]]:
     """(header, records) of a run's audit log; a line being written (incomplete) is skipped."""
+    header, records, _ = _read_audit(run_dir)
+    return header, records
+
+
+def _read_audit(run_dir: str | Path) -> tuple[dict, list[dict], list[int]]:
+    """(header, records, the line number of each record); ``UsageError`` with one line for a file
+    that is not an audit log (binary data, a directory, JSON that is not one object per line)."""
+    from runkeeper.cli import UsageError
     path = Path(run_dir) / AUDIT_FILE
     if not path.exists():
         raise FileNotFoundError(f"--explain: {path} does not exist (was the run made with --no-audit, "
                                 "or by an algorithm without a prior and without shaping?)")
-    header, records = {}, []
-    with open(path) as fh:
-        for line in fh:
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if rec.get("kind") == "header":
-                header = rec
-            else:
-                records.append(rec)
-    return header, records
-
-
+    if not path.is_file():
+        raise UsageError(f"--explain: {path} is not a file; give a run folder whose audit.jsonl run.py wrote")
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise UsageError(f"--explain: {path} cannot be read ({exc.strerror})") from None
+    header, records, lines = {}, [], []
+    for n, line in enumerate(raw.split(b"\n"), start=1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line.decode("utf-8"))
+        except UnicodeDecodeError:
+            raise UsageError(f"--explain: {path} line {n} is not text (binary data?); it is not an audit log "
+                             "written by run.py") from None
+        except json.JSONDecodeError:
+            continue                     # a record cut short by a kill, or still being written
+        if not isinstance(rec, dict):
+            raise UsageError(f"--explain: {path} line {n} holds a JSON {type(rec).__name__}, not a record "
+                             "(an object); it is not an audit log written by run.py")
+        if rec.get("kind") == "header":
+            header = rec
+        else:
+            records.append(rec)
+            lines.append(n)
+    return header, records, lines
 def _signed(items: dict, digits: int = 3) -> tuple[str, str]:
     pos = sorted(((k, v) for k, v in items.items() if v > 0), key=lambda kv: -kv[1])
     neg = sorted(((k, v) for k, v in items.items() if v < 0), key=lambda kv: kv[1])
@@ -263,16 +283,28 @@ def explain_record(rec: dict, header: dict) -> str:
 
 def explain(run_dir: str | Path, step: int | None = None, last: int | None = None) -> list[str]:
     """Lines for ``--explain``: the records at the step closest to ``step``, or the last ``last``
-    records (default 10)."""
-    header, records = read_audit(run_dir)
+    records (default 10).  A record that lacks what its kind needs is one line of ``UsageError``."""
+    from runkeeper.cli import UsageError
+    header, records, numbers = _read_audit(run_dir)
     if not records:
         return ["(the audit log holds no records yet)"]
+    for rec, n in zip(records, numbers):
+        if not isinstance(rec.get("step"), (int, float)) or rec.get("kind") not in ("decision", "reward"):
+            raise UsageError(f"--explain: {Path(run_dir) / AUDIT_FILE} line {n} is not a decision or reward record "
+                             "with a step; it is not an audit log written by run.py")
     if step is not None:
         nearest = min(records, key=lambda r: abs(r["step"] - step))["step"]
-        chosen = [r for r in records if r["step"] == nearest]
+        chosen = [(r, n) for r, n in zip(records, numbers) if r["step"] == nearest]
     else:
-        chosen = records[-(last or 10):]
-    return [explain_record(r, header) for r in chosen]
+        chosen = list(zip(records, numbers))[-(last or 10):]
+    out = []
+    for rec, n in chosen:
+        try:
+            out.append(explain_record(rec, header))
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise UsageError(f"--explain: {Path(run_dir) / AUDIT_FILE} line {n}: a {rec['kind']} record that "
+                             f"cannot be read ({type(exc).__name__}: {exc}); not written by this version of run.py?") from None
+    return out
 
 
 def check_record(rec: dict, tol: float = 1e-6) -> bool:
