@@ -139,7 +139,8 @@ class DoorKeyPredicates(PredicateSet):
 
 
 def make_doorkey(gym_id: str) -> gym.Env:
-    """The DoorKey env with the full-grid RGB observation (tile 8: 8 pixels per cell)."""
+    """A MiniGrid env (DoorKey, or any other id: see registry.generic_task) with the full-grid RGB
+    observation (tile 8: 8 pixels per cell)."""
     import minigrid  # noqa: F401  (registers the MiniGrid ids)
     from minigrid.wrappers import ImgObsWrapper, RGBImgObsWrapper
 

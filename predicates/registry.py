@@ -54,20 +54,44 @@ def paper_task_names() -> list[str]:
     return [n for n, t in all_tasks().items() if t.paper_pairs]
 
 
+#: packages that register their gymnasium ids only once imported (gymnasium 1.x loads no plugins), by prefix
+_REGISTERED_BY = {"MiniGrid-": "minigrid", "BabyAI-": "minigrid", "ALE/": "ale_py"}
+_MINIGRID = ("MiniGrid-", "BabyAI-")
+
+
+def _register(name: str) -> None:
+    """Import the package that registers ``name`` (MiniGrid, ALE) if it is installed."""
+    for prefix, package in _REGISTERED_BY.items():
+        if name.startswith(prefix) and name not in gym.registry:
+            try:
+                module = importlib.import_module(package)
+            except ImportError:
+                return
+            if package == "ale_py":
+                gym.register_envs(module)
+
+
 def generic_task(env_id: str) -> Task:
-    """Any registered gymnasium id: Phi = 0, no predicates, budgets from the classic defaults."""
+    """Any registered gymnasium id: Phi = 0, no predicates, budgets from the classic defaults.  A MiniGrid
+    id gets the full-grid RGB view of the DoorKey tasks (its own observation is a Dict the networks
+    cannot take); an id whose observations are not an array is refused by run.py's preflight."""
     spec = gym.spec(env_id)
-    env = gym.make(env_id)
+    if env_id.startswith(_MINIGRID):
+        from predicates.minigrid import make_doorkey
+        build, note = (lambda train: make_doorkey(env_id)), "generic MiniGrid id: full-grid RGB (tile 8), Phi = 0"
+    else:
+        build, note = (lambda train: gym.make(env_id)), "generic gymnasium id: Phi = 0"
+    env = build(True)
     try:
         discrete = isinstance(env.action_space, gym.spaces.Discrete)
         image = isinstance(env.observation_space, gym.spaces.Box) and len(env.observation_space.shape) == 3
     finally:
         env.close()
-    return Task(name=env_id, gym_id=env_id, build=lambda train: gym.make(env_id), domain="generic",
+    return Task(name=env_id, gym_id=env_id, build=build, domain="generic",
                 action="discrete" if discrete else "continuous", network="cnn" if image else "mlp",
                 budget=100_000, eval_every=5_000, eval_episodes=10,
                 algos=DISCRETE_ALGOS if discrete else CONTINUOUS_ALGOS,
-                max_episode_steps=spec.max_episode_steps, note="generic gymnasium id: Phi = 0")
+                max_episode_steps=spec.max_episode_steps, note=note)
 
 
 def get_task(name: str) -> Task:
@@ -75,6 +99,7 @@ def get_task(name: str) -> Task:
     tasks = all_tasks()
     if name in tasks:
         return tasks[name]
+    _register(name)
     if name in gym.registry:
         return generic_task(name)
     close = difflib.get_close_matches(name, list(tasks) + list(gym.registry), n=1, cutoff=0.5)

@@ -46,8 +46,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from hp_hr.variants import SECONDARY
-from runkeeper.cli import UsageError
+from hp_hr.variants import SECONDARY, VARIANTS
+from runkeeper.cli import ALIASES, MAX_SEED, UsageError
 from runkeeper.files import write_json_atomic
 from runkeeper.runlog import git_commit, run_dir, versions
 from runkeeper.seeding import PAPER_SEEDS
@@ -134,7 +134,19 @@ def parse_seeds(text: str) -> tuple[int, ...]:
         raise UsageError(f"--seeds: expected 'paper' or comma-separated integers, got {text!r}") from None
     if not seeds:
         raise UsageError("--seeds: no seeds given; use 'paper' or e.g. 0,7,13")
+    if any(s < 0 or s > MAX_SEED for s in seeds):
+        raise UsageError(f"--seeds: every seed must be between 0 and {MAX_SEED}, got {text!r}")
     return seeds
+
+
+def check_algorithms(algos: Sequence[str]) -> None:
+    """Every name in --algo must be an algorithm: a misspelt one is an error, not a silent drop."""
+    import difflib
+    for a in algos:
+        if a not in VARIANTS:
+            close = difflib.get_close_matches(a, list(VARIANTS), n=1)
+            raise UsageError(f"--algo: unknown algorithm {a!r}" + (f" (did you mean {close[0]!r}?)" if close else "")
+                             + f"; choose from {', '.join(VARIANTS)}")
 
 
 def _csv(text: str) -> list[str]:
@@ -274,15 +286,17 @@ def flag_values(flags: Sequence[str]) -> dict[str, Any]:
             i += 1
             continue
         name, eq, val = tok[2:].partition("=")
+        key = name.replace("-", "_")
+        key = ALIASES.get(key, key)                  # an old name (SAC's --lr) counts as the new one
         if eq:
-            out[name.replace("-", "_")] = val
+            out[key] = val
         elif i + 1 < len(flags) and not flags[i + 1].startswith("--"):
-            out[name.replace("-", "_")] = flags[i + 1]
+            out[key] = flags[i + 1]
             i += 1
-        elif name.startswith("no-"):
-            out[name[3:].replace("-", "_")] = False
+        elif key.startswith("no_"):
+            out[key[3:]] = False
         else:
-            out[name.replace("-", "_")] = True
+            out[key] = True
         i += 1
     return out
 
@@ -303,7 +317,8 @@ def done_status(job: Job, out: str | Path) -> tuple[bool, str]:
         return False, "no summary.json" if folder.exists() else "new"
     try:
         args = json.loads((folder / "config.json").read_text())["args"]
-    except (OSError, ValueError, KeyError):
+        args = {ALIASES.get(k, k): v for k, v in args.items()}        # a config from before a rename
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return False, "unreadable config.json"
     want = {"algo": job.algo, "env": job.task, "seed": job.seed, "tag": job.tag,
             **{k: v for k, v in flag_values(job.flags).items() if k not in ("quiet", "out", "fresh", "resume")}}
@@ -492,8 +507,9 @@ def run_grid(jobs: Sequence[Job], out: str | Path, workers: int = 1, backend: st
         done, why = done_status(j, out)
         if done:
             outcomes.append(Outcome(j, "skipped"))
-        elif why.startswith("config changed"):
-            # start over: a checkpoint left there belongs to the old configuration
+        elif why.startswith(("config changed", "unreadable config.json")):
+            # start over: a checkpoint left there belongs to the old configuration (run.py refuses a
+            # folder that holds a finished run unless --fresh says so)
             report(f"re-running {j.label()} from scratch: {why}")
             todo.append(Job(j.algo, j.task, j.seed, j.tag, j.flags + ("--fresh",)))
         else:
@@ -660,7 +676,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="paper: the 10 tasks x pairs x 10 seeds at the paper's budgets; small: the reduced-budget "
                         "replication of README 'Results' (10 seeds, CPU-sized budgets); quick: minutes on a laptop")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="runs at a time (default: the cores)")
-    p.add_argument("--backend", default="local", choices=["local", "ray"])
+    p.add_argument("--backend", default="local", choices=["local", "ray"],
+                   help="local (a pool of --workers processes) or ray (one Ray task per run)")
     p.add_argument("--ray-address", default=None, help="address of a running Ray cluster (default: start a local one)")
     p.add_argument("--out", default="runs", help="root of the run folders")
     p.add_argument("--ablation", default="", help="comma-separated: " + ", ".join(ABLATIONS))
@@ -692,6 +709,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise UsageError(f"--workers: must be >= 1, got {ns.workers}")
     seeds = parse_seeds(ns.seeds) if ns.seeds else None
     algos, tasks = _csv(ns.algo), _csv(ns.env)
+    check_algorithms(algos)
     ablations = _csv(ns.ablation)
     for ab in ablations:
         ablation_variants("h-x", ab)             # validates the name
