@@ -707,6 +707,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if ns.workers < 1:
         raise UsageError(f"--workers: must be >= 1, got {ns.workers}")
+    if ns.backend == "ray" and not ns.dry_run:
+        try:                                  # before any folder is made, not once the grid has started
+            import ray  # noqa: F401
+        except ImportError:
+            raise UsageError(f"--backend ray: the 'ray' package is missing; pip install {RAY_PIN}") from None
     seeds = parse_seeds(ns.seeds) if ns.seeds else None
     algos, tasks = _csv(ns.algo), _csv(ns.env)
     check_algorithms(algos)
