@@ -156,6 +156,37 @@ def test_changed_config_is_run_again_fresh(fake, tmp_path):
     assert cfg["args"]["total_steps"] == 200
 
 
+def test_a_finished_run_with_an_unreadable_config_is_run_again_fresh(fake, tmp_path):
+    """run.py refuses a folder holding a finished run unless --fresh: the grid says --fresh whenever it
+    cannot tell the configuration is the same."""
+    out = tmp_path / "runs"
+    out.mkdir()
+    args = ["--algo", "ppo", "--env", "T", "--seeds", "0", "--out", str(out), "--entry", str(fake), "--workers", "1"]
+    assert grid.main(args) == 0
+    (out / "T" / "ppo" / "seed0" / "config.json").write_text("{cut short")
+    assert grid.main(args) == 0
+    assert calls(out) == ["T ppo  0 fresh=False", "T ppo  0 fresh=True"]
+
+
+def test_the_old_flag_name_lr_counts_as_learning_rate(tmp_path):
+    assert grid.flag_values(["--lr", "1e-3", "--no-autotune"]) == {"learning_rate": "1e-3", "autotune": False}
+    job = grid.Job("sac", "Pendulum-v1", 0, "", ("--learning-rate", "0.001"))
+    folder = job.folder(tmp_path)
+    folder.mkdir(parents=True)
+    (folder / "summary.json").write_text(json.dumps({"status": "finished"}))
+    old = {"algo": "sac", "env": "Pendulum-v1", "seed": 0, "tag": "", "lr": 0.001}       # before the rename
+    (folder / "config.json").write_text(json.dumps({"args": old}))
+    assert grid.done_status(job, tmp_path) == (True, "")
+
+
+def test_a_misspelt_algorithm_or_a_negative_seed_stops_the_grid_before_it_starts(tmp_path):
+    with pytest.raises(UsageError, match="did you mean 'h-ppo'"):
+        grid.main(["--algo", "ppo,h-pppo", "--env", "T", "--out", str(tmp_path / "runs")])
+    with pytest.raises(UsageError, match="--seeds"):
+        grid.main(["--algo", "ppo", "--env", "T", "--seeds", "0,-7", "--out", str(tmp_path / "runs")])
+    assert not (tmp_path / "runs").exists()
+
+
 def test_crashing_run_is_reported_and_others_finish(fake, tmp_path, monkeypatch, capsys):
     out = tmp_path / "runs"
     out.mkdir()
