@@ -111,8 +111,8 @@ def test_sigterm_checkpoints_exits_143_and_resumes_exactly(tmp_path, reference, 
 
     # a different budget or learning rate would silently make another run: refused with exit 2
     with pytest.raises(SystemExit) as exc:
-        run_py.main([*SMALL, "--out", str(tmp_path), "--lr", "1e-3"])
-    assert exc.value.code == 2 and "--lr" in capsys.readouterr().err
+        run_py.main([*SMALL, "--out", str(tmp_path), "--lr", "1e-3"])       # the old name of --learning-rate
+    assert exc.value.code == 2 and "--learning-rate 0.0003 (now 0.001)" in capsys.readouterr().err
 
     assert run_py.main([*SMALL, "--out", str(tmp_path), "--resume"]) == 0
     same_run(reference, folder(tmp_path))
