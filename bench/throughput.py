@@ -252,7 +252,7 @@ def sb3_model(algo: str, args, task, seed: int):
                                                             weight_decay=args.weight_decay)),
                    **common)
     if base == "sac":
-        return SAC("MlpPolicy", sb3_vec_env(task, args.num_envs), learning_rate=args.lr,
+        return SAC("MlpPolicy", sb3_vec_env(task, args.num_envs), learning_rate=args.learning_rate,
                    buffer_size=args.buffer_size, learning_starts=args.learning_starts, batch_size=args.batch_size,
                    tau=args.tau, gamma=args.gamma, train_freq=1, gradient_steps=args.updates_per_step,
                    ent_coef=f"auto_{args.alpha_init}" if args.autotune else args.alpha_init,

@@ -16,6 +16,12 @@ What it holds: the run folder and its logs (``runkeeper.runlog.Run``), the audit
 (``keeper.audit``, ``runkeeper.audit.Audit``), checkpoints with resumption, the signal handler and
 the non-finite guard.
 
+The order at start is what keeps a run folder from damage: the room on ``--out``; the folder's state,
+read only (a finished or failed run is refused unless ``--fresh``); the folder's lock (``.lock``, one
+process per folder); for a continuation, checkpoint.pt read and its settings compared; the stale
+``.*.tmp`` files of a writer killed mid-write removed; and only then the Run, which deletes old files
+(a fresh start) and writes config.json.  run.py has checked the arguments and the env before.
+
 Checkpoints (``checkpoint.pt``, written atomically) carry every part's ``state_dict`` (networks,
 optimisers, the HP hook's normaliser and memory, replay buffers, running normalisers), the global
 random generators and the named numpy generators in ``rngs``, the pickled envs where they can be

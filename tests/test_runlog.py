@@ -71,3 +71,25 @@ def test_a_failed_run_is_not_silently_overwritten(tmp_path):
     assert (run.dir / "checkpoint.pt").exists()
     fresh, _ = _run(tmp_path, fresh=True)
     assert not (fresh.dir / "checkpoint.pt").exists() and not (fresh.dir / "summary.json").exists()
+
+
+def test_a_finished_run_is_never_started_over_without_fresh(tmp_path):
+    """The same arguments again on a finished run: refused, nothing deleted (a grid skips it instead)."""
+    from runkeeper.cli import UsageError
+    run, _ = _run(tmp_path)
+    run.start()
+    run.finish(10)
+    before = {p.name: p.read_bytes() for p in run.dir.iterdir()}
+    with pytest.raises(UsageError, match="holds a finished run.*--fresh"):
+        _run(tmp_path)
+    assert {p.name: p.read_bytes() for p in run.dir.iterdir()} == before
+
+
+def test_the_refusal_of_a_failed_run_mentions_a_checkpoint_only_when_there_is_one(tmp_path):
+    from runkeeper.cli import UsageError
+    run, _ = _run(tmp_path)
+    run.start()
+    run.finish(10, status="failed", reason="non-finite TD loss at step 10")
+    with pytest.raises(UsageError) as exc:
+        _run(tmp_path)
+    assert "status 'failed'" in str(exc.value) and "checkpoint" not in str(exc.value)
