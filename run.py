@@ -31,8 +31,10 @@ def usage_exit(message: str) -> NoReturn:
 def _epilog(grid_flags: bool = False) -> str:
     """The algorithms and tasks; without --algo also the grid, report and explain flags."""
     from predicates.registry import all_tasks
-    lines = ["algorithms: " + " ".join(ALGOS),
-             "  run.py --algo ALGO --help lists that algorithm's own flags (e.g. --learning-rate, --gamma)", "", "tasks:"]
+    lines = ["algorithms: " + " ".join(ALGOS)]
+    if grid_flags:
+        lines.append("  run.py --algo ALGO --help lists that algorithm's own flags (e.g. --learning-rate, --gamma)")
+    lines += ["", "tasks:"]
     for name, t in all_tasks().items():
         lines.append(f"  {name:<26} {t.action:<10} budget {t.budget:>9,} steps  algos: {' '.join(t.algos)}"
                      + (f"  [{t.note}]" if t.note else ""))
