@@ -303,7 +303,8 @@ def explain(run_dir: str | Path, step: int | None = None, last: int | None = Non
             out.append(explain_record(rec, header))
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise UsageError(f"--explain: {Path(run_dir) / AUDIT_FILE} line {n}: a {rec['kind']} record that "
-                             f"cannot be read ({type(exc).__name__}: {exc}); not written by this version of run.py?") from None
+                             f"cannot be read ({type(exc).__name__}: {exc}); not written by this version of "
+                             "run.py?") from None
     return out
 
 

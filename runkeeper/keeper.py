@@ -200,7 +200,8 @@ class Keeper:
             ckpt = load_checkpoint(folder, "cpu")
         except Exception as exc:                          # noqa: BLE001 -- a truncated or foreign file
             raise UsageError(f"--resume: {path} cannot be read ({type(exc).__name__}); start over with --fresh") from None
-        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or not isinstance(ckpt.get("args"), dict):
+        readable = isinstance(ckpt, dict) and isinstance(ckpt.get("args"), dict)
+        if not readable or ckpt.get("format") != CHECKPOINT_FORMAT:
             raise UsageError(f"--resume: {path} was written by another version of this code (checkpoint "
                              "format differs); start over with --fresh")
         diff = self.differing_settings(self.args, ckpt["args"])
