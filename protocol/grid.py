@@ -16,8 +16,12 @@ imports no algorithm: the runs reach them through run.py.
 Resuming: a run whose ``summary.json`` exists and whose ``config.json`` holds the same values for
 every flag the grid passes (algo, env, seed, tag and the pass-through flags) is skipped; a folder
 without ``summary.json`` (killed, crashed) is run again: run.py continues it from its checkpoint
-if it left one (runkeeper/keeper.py), otherwise from scratch; a finished run whose configuration
-differs from the grid's is run again with ``--fresh``.
+if it left one (runkeeper/keeper.py), otherwise from scratch; a run whose configuration differs
+from the grid's, or whose summary.json says it failed (or cannot be read), is run again with
+``--fresh``.  The runs write their output to files, not to pipes: a grid that dies leaves its runs
+going (they finish; the next grid skips them, or is refused by a folder's lock while one still
+runs); SIGTERM or SIGHUP to the grid stops each running run with a checkpoint, and the same command
+continues them.
 Jobs that map to the same folder are run once.  A crashing run is reported with the tail of its
 stderr and the others go on; the exit status is 1 if any run failed.
 
@@ -36,6 +40,7 @@ import math
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -320,6 +325,13 @@ def done_status(job: Job, out: str | Path) -> tuple[bool, str]:
     if not (folder / "summary.json").exists():
         return False, "no summary.json" if folder.exists() else "new"
     try:
+        summary = json.loads((folder / "summary.json").read_text())
+        status, reason = summary.get("status", "finished"), summary.get("reason", "")
+    except (OSError, ValueError, AttributeError):
+        return False, "unreadable summary.json"
+    if status != "finished":
+        return False, f"failed earlier ({reason or status})"
+    try:
         args = json.loads((folder / "config.json").read_text())["args"]
         args = {ALIASES.get(k, k): v for k, v in args.items()}        # a config from before a rename
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
@@ -357,11 +369,49 @@ def _child_env() -> dict[str, str]:
     return env
 
 
+#: the runs this grid process has started and not yet seen end (a signal to the grid reaches them)
+_RUNNING: set[subprocess.Popen] = set()
+_RUNNING_LOCK = threading.Lock()
+
+
 def execute_command(cmd: list[str], cwd: str, env: dict[str, str] | None = None) -> tuple[int, str, str, float]:
-    """Run one command; (returncode, stdout, stderr, seconds).  Also the body of the Ray task."""
+    """Run one command; (returncode, stdout, stderr, seconds).  Also the body of the Ray task.
+    The run writes its output to files, not to a pipe: if the grid dies, the run is not killed by
+    a broken pipe at its next print but finishes (or is stopped by the signal the grid passes on)."""
+    import tempfile
     t0 = time.perf_counter()
-    res = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
-    return res.returncode, res.stdout, res.stderr, time.perf_counter() - t0
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=out, stderr=err, stdin=subprocess.DEVNULL)
+        with _RUNNING_LOCK:
+            _RUNNING.add(proc)
+        try:
+            rc = proc.wait()
+        finally:
+            with _RUNNING_LOCK:
+                _RUNNING.discard(proc)
+        out.seek(0)
+        err.seek(0)
+        return rc, out.read(), err.read(), time.perf_counter() - t0
+
+
+def _pass_signal_on(signum: int, frame: Any) -> None:
+    """SIGTERM/SIGHUP to the grid: each running run gets SIGTERM, checkpoints and stops unfinished
+    (the same grid command continues it); then the grid ends with 128 + signum."""
+    with _RUNNING_LOCK:
+        procs = list(_RUNNING)
+    for proc in procs:
+        try:
+            proc.send_signal(signal.SIGTERM)
+        except OSError:
+            pass
+    for proc in procs:
+        try:
+            proc.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    print(f"grid: {signal.Signals(signum).name}: {len(procs)} running run(s) stopped with a checkpoint; "
+          "the same command continues them", file=sys.stderr)
+    os._exit(128 + signum)
 
 
 def _log_path(out: Path, job: Job) -> Path:
@@ -511,9 +561,9 @@ def run_grid(jobs: Sequence[Job], out: str | Path, workers: int = 1, backend: st
         done, why = done_status(j, out)
         if done:
             outcomes.append(Outcome(j, "skipped"))
-        elif why.startswith(("config changed", "unreadable config.json")):
-            # start over: a checkpoint left there belongs to the old configuration (run.py refuses a
-            # folder that holds a finished run unless --fresh says so)
+        elif why.startswith(("config changed", "unreadable", "failed earlier")):
+            # start over: a checkpoint left there belongs to the old configuration or to a run that
+            # failed (run.py refuses a folder that holds a finished or failed run unless --fresh)
             report(f"re-running {j.label()} from scratch: {why}")
             todo.append(Job(j.algo, j.task, j.seed, j.tag, j.flags + ("--fresh",)))
         else:
@@ -521,13 +571,20 @@ def run_grid(jobs: Sequence[Job], out: str | Path, workers: int = 1, backend: st
             todo.append(j)
     report(f"grid: {len(outcomes) + len(todo)} runs, {len(outcomes)} already finished, {len(todo)} to run "
            f"({backend}, {workers} worker{'s' * (workers != 1)}) -> {out}")
-    with GpuSampler(out) as gpu:
-        if backend == "local":
-            outcomes += run_local(todo, out, workers, Path(entry), report)
-        elif backend == "ray":
-            outcomes += run_ray(todo, out, workers, Path(entry), ray_address, report)
-        else:
-            raise UsageError(f"--backend: expected local or ray, got {backend!r}")
+    passing_on = backend == "local" and threading.current_thread() is threading.main_thread()
+    before = {signum: signal.signal(signum, _pass_signal_on) for signum in (signal.SIGTERM, signal.SIGHUP)} \
+        if passing_on else {}
+    try:
+        with GpuSampler(out) as gpu:
+            if backend == "local":
+                outcomes += run_local(todo, out, workers, Path(entry), report)
+            elif backend == "ray":
+                outcomes += run_ray(todo, out, workers, Path(entry), ray_address, report)
+            else:
+                raise UsageError(f"--backend: expected local or ray, got {backend!r}")
+    finally:
+        for signum, handler in before.items():
+            signal.signal(signum, handler)
     info = {**(info or {}), **gpu.summary(), "backend": backend, "workers": workers}
     manifest = _manifest(out, argv, info, outcomes, started)
     write_json_atomic(out / "manifest.json", manifest)

@@ -45,6 +45,23 @@ FAKE = textwrap.dedent('''
         import signal
         os.kill(os.getppid(), signal.SIGKILL)     # the grid process itself dies, mid-grid
         sys.exit(9)
+    if str(a.seed) == os.environ.get("FAKE_ORPHAN_SEED"):
+        import signal
+        (Path(a.out) / "orphan.pid").write_text(str(os.getpid()))
+        parent = os.getppid()
+        os.kill(parent, signal.SIGKILL)           # the grid dies; this run goes on and prints a lot
+        while os.getppid() == parent:
+            pass
+        for k in range(2000):
+            print(f"progress line {k} " + "x" * 60, flush=True)
+    if str(a.seed) == os.environ.get("FAKE_TERM_SEED"):
+        import signal
+        signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM])
+        os.kill(os.getppid(), signal.SIGTERM)     # someone stops the grid while this run is going
+        got = signal.sigtimedwait([signal.SIGTERM], 60)
+        with open(Path(a.out) / "calls.log", "a") as fh:
+            fh.write(f"seed {a.seed}: {'SIGTERM' if got else 'no signal'}\\n")
+        sys.exit(143)                              # unfinished: no summary.json, like run.py's checkpoint exit
     if str(a.seed) in os.environ.get("FAKE_CRASH_SEEDS", "").split(","):
         print("Traceback (most recent call last):\\nRuntimeError: fake crash on purpose", file=sys.stderr)
         sys.exit(3)
@@ -166,6 +183,63 @@ def test_a_finished_run_with_an_unreadable_config_is_run_again_fresh(fake, tmp_p
     (out / "T" / "ppo" / "seed0" / "config.json").write_text("{cut short")
     assert grid.main(args) == 0
     assert calls(out) == ["T ppo  0 fresh=False", "T ppo  0 fresh=True"]
+
+
+def test_a_failed_run_is_run_again_fresh(fake, tmp_path):
+    """summary.json status 'failed' (or unreadable) is not a finished run: run.py would refuse the
+    folder without --fresh, so the grid starts it over with --fresh."""
+    out = tmp_path / "runs"
+    out.mkdir()
+    args = ["--algo", "ppo", "--env", "T", "--seeds", "0,7", "--out", str(out), "--entry", str(fake), "--workers", "1"]
+    assert grid.main(args) == 0
+    summary = out / "T" / "ppo" / "seed0" / "summary.json"
+    summary.write_text(json.dumps({**json.loads(summary.read_text()), "status": "failed", "reason": "disk full"}))
+    (out / "T" / "ppo" / "seed7" / "summary.json").write_text("[not json")
+    job = grid.Job("ppo", "T", 0, "", ())
+    assert grid.done_status(job, out) == (False, "failed earlier (disk full)")
+    assert grid.main(args) == 0
+    assert sorted(calls(out)[2:]) == ["T ppo  0 fresh=True", "T ppo  7 fresh=True"]
+    assert json.loads(summary.read_text())["status"] == "finished"
+
+
+def test_a_run_outlives_its_killed_grid_without_a_broken_pipe(fake, tmp_path):
+    """The runs write to files, not to the grid's pipes: a SIGKILLed grid does not take its running
+    runs down with a BrokenPipeError at their next print (they were marked failed that way)."""
+    import select
+    out = tmp_path / "runs"
+    out.mkdir()
+    code = "import sys; from protocol import grid; sys.exit(grid.main(sys.argv[1:]))"
+    args = [sys.executable, "-c", code, "--algo", "ppo", "--env", "T", "--seeds", "5", "--workers", "1",
+            "--out", str(out), "--entry", str(fake)]
+    env = {**__import__("os").environ, "FAKE_ORPHAN_SEED": "5"}
+    killed = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert killed.returncode == -9
+    pid = int((out / "orphan.pid").read_text())
+    try:
+        fd = __import__("os").pidfd_open(pid)            # wait for a process that is not our child
+    except ProcessLookupError:
+        pass                                             # it has ended already
+    else:
+        assert select.select([fd], [], [], 60)[0], "the orphaned run did not end within 60 s"
+        __import__("os").close(fd)
+    assert json.loads((out / "T" / "ppo" / "seed5" / "summary.json").read_text())["status"] == "finished"
+
+
+def test_sigterm_to_the_grid_stops_its_runs_unfinished_and_the_same_command_continues(fake, tmp_path):
+    out = tmp_path / "runs"
+    out.mkdir()
+    code = "import sys; from protocol import grid; sys.exit(grid.main(sys.argv[1:]))"
+    args = [sys.executable, "-c", code, "--algo", "ppo", "--env", "T", "--seeds", "3", "--workers", "1",
+            "--out", str(out), "--entry", str(fake)]
+    env = {**__import__("os").environ, "FAKE_TERM_SEED": "3"}
+    stopped = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert stopped.returncode == 128 + 15, stopped.stdout + stopped.stderr
+    assert "SIGTERM: 1 running run(s) stopped with a checkpoint" in stopped.stderr
+    assert "seed 3: SIGTERM" in calls(out)
+    env.pop("FAKE_TERM_SEED")
+    again = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and "0 already finished, 1 to run" in again.stdout
+    assert calls(out)[-1] == "T ppo  3 fresh=False"
 
 
 def test_the_old_flag_name_lr_counts_as_learning_rate(tmp_path):
