@@ -500,6 +500,34 @@ ABLATION_HEAD = ["Task", "Pair", "Variant", "Method", "n", "Steps80 med", "ΔSte
                  "ΔFinal abs", "Stab", "ΔStab %", "Adj p steps", "Adj p final", "Adj p stab", "Holm family (m)"]
 
 
+VS_PAPER_COLS = ["task", "pair", "n_base", "n_h"] + [f"{k}{x}" for k in ("d_steps_pct", "d_final_pct", "d_stab_pct")
+                                                   for x in ("", "_lo", "_hi", "_adj_p", "_paper")] + ["paper_figure"]
+VS_PAPER_MD = ["Task", "Pair", "n", "ΔSteps80 % [95% CI]", "adj p", "paper", "ΔFinal % [95% CI]", "adj p ",
+               "paper ", "ΔStab % [95% CI]", "adj p  ", "paper  ", "paper's figure"]
+
+
+def vs_paper_rows(pairs: Iterable[dict]) -> list[dict]:
+    """One row per measured pair: its three Δ% with CIs and adjusted p beside the paper's numbers."""
+    from protocol.paper_numbers import paper_figure
+    rows = []
+    for c in sorted(pairs, key=lambda c: (c["task"], c["pair"])):
+        what, deltas, paper_p = paper_figure(c["task"], c["pair"], c["domain"])
+        row = {"task": c["task"], "pair": c["pair"], "n_base": c["n_base"], "n_h": c["n_h"], "paper_figure": what,
+               "Task": c["task"], "Pair": c["pair"], "n": f"{c['n_base']}/{c['n_h']}", "paper's figure": what}
+        for k, (key, adj, lo, hi) in enumerate((("d_steps_pct", "adj_p_steps", "d_steps_lo", "d_steps_hi"),
+                                                ("d_final_pct", "adj_p_final", "d_final_lo", "d_final_hi"),
+                                                ("d_stab_pct", "adj_p_stab", "d_stab_lo", "d_stab_hi"))):
+            row.update({key: c[key], f"{key}_lo": c[lo], f"{key}_hi": c[hi], f"{key}_adj_p": c[adj],
+                        f"{key}_paper": deltas[k]})
+            sp = " " * k
+            row[("ΔSteps80 % [95% CI]", "ΔFinal % [95% CI]", "ΔStab % [95% CI]")[k]] = (
+                f"{_fmt(c[key])} [{_fmt(c[lo])}, {_fmt(c[hi])}]")
+            row[f"adj p{sp}"] = _fmt(c[adj], 3)
+            row[f"paper{sp}"] = _fmt(deltas[k]) + (f" (p {paper_p[k]:.1f})" if paper_p is not None else "")
+        rows.append(row)
+    return rows
+
+
 def _table3_rows(comps: Iterable[dict]) -> list[dict]:
     rows = []
     for c in comps:
@@ -695,6 +723,12 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
         if cs:
             md_parts.append(save_table(f"table{num}", _table3_rows(cs), TABLE3_HEAD, f"Table {num} — {title}; {cap3}",
                                        digits=_pct_digits(TABLE3_HEAD)))
+    if pairs:
+        md_parts.append(save_table("table_vs_paper", vs_paper_rows(pairs), VS_PAPER_COLS,
+                                   "Measured beside the paper — each pair's Δ% with its 95% CI (bootstrap over "
+                                   f"the runs) and Holm-adjusted p ({cap3}), next to the paper's figure for the same "
+                                   "pair (Tables 3a-3d), its larger task, or its domain median / aggregate "
+                                   "(protocol/paper_numbers.py)", md_cols=VS_PAPER_MD))
     for kind, title in (("pbrs-ppo", "Secondary: PBRS-PPO vs PPO"), ("rnd-ppo", "Secondary: RND-PPO vs PPO"),
                         ("ablation", "Ablations (each variant vs the base algorithm)")):
         cs = [c for c in comps if c["kind"] == kind]

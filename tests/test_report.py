@@ -171,3 +171,13 @@ def test_report_through_run_py(tmp_path):
     bad = subprocess.run([sys.executable, "run.py", "--report", str(tmp_path / "missing")],
                          cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no such folder" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_a_measured_pair_is_put_beside_the_paper_figure_for_the_same_pair_or_its_larger_task():
+    from protocol.paper_numbers import AGGREGATE, DOMAINS, paper_figure
+    what, deltas, p = paper_figure("LunarLander-v2", "PPO→H-PPO", "box2d")
+    assert deltas == (35.5, -0.5, 70.5) and p == (0.0, 0.9, 1.0) and what == "LunarLander-v2 PPO→H-PPO"
+    what, deltas, _ = paper_figure("Sokoban-7x7", "A2C→H-A2C", "grid")
+    assert deltas == (35.7, 2.1, 66.5) and "Sokoban-10x10" in what and "larger task" in what
+    assert paper_figure("Pendulum-v1", "SAC→H-SAC", "classic")[1] == tuple(v[0] for v in AGGREGATE.values())
+    assert paper_figure("Acrobot-v1", "PPO→H-PPO", "box2d")[1] == DOMAINS["box2d"]

@@ -13,7 +13,8 @@ from protocol import grid, report
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE = ROOT / "results" / "small"
-TABLES = ("table2_aggregate.csv", "table3_domains.csv", "table_tests.csv", "table_ablation.csv", "per_run.csv")
+TABLES = ("table2_aggregate.csv", "table3_domains.csv", "table_tests.csv", "table_ablation.csv", "per_run.csv",
+          "table_vs_paper.csv")
 
 pytestmark = pytest.mark.skipif(not (BUNDLE / "report").is_dir(), reason="no results bundle committed")
 
