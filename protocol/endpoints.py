@@ -331,6 +331,7 @@ def run_endpoints(run: RunRecord, thr: Threshold | None) -> dict:
             "budget": run.budget, "budget_used": run.budget_used,
             "early_stopped": run.early_stopped,
             "evaluations": len(run.steps), "wall_s": float(run.summary.get("wall_s", float("nan"))),
+            "cpu_s": float(run.summary.get("cpu_s") if run.summary.get("cpu_s") is not None else float("nan")),
             "status": run.summary.get("status", ""),
             # <task>/<method>/seed<k> inside the runs folder, however that folder was spelled
             "path": "/".join(Path(run.path).parts[-3:])}

@@ -491,7 +491,7 @@ DETAIL_COLS = ["family", "holm_m", "primary", "kind", "task", "paper_task", "dom
                "base_stab", "h_stab", "d_stab_pct", "d_stab_lo", "d_stab_hi", "p_perm_stab", "adj_p_stab",
                "return_range", "small_scale", "notes"]
 PER_RUN_COLS = ["task", "domain", "method", "algo", "tag", "seed", "steps_to_80", "crossed", "threshold",
-                "final_score", "budget", "budget_used", "early_stopped", "evaluations", "wall_s", "gpu_hours",
+                "final_score", "budget", "budget_used", "early_stopped", "evaluations", "wall_s", "cpu_s", "gpu_hours",
                 "status", "path"]
 TESTS_HEAD = ["Family", "Task", "Pair", "n base", "n H", "n paired", "p Welch steps", "adj p steps",
               "p Wilcoxon steps", "adj p Wilcoxon steps", "p Welch final", "adj p final", "p Wilcoxon final",
@@ -868,20 +868,36 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
     # ---- overhead (Sec. IV-H) --------------------------------------------------------------
     ov = []
     wall = {k: _finite([r["wall_s"] for r in v]) for k, v in by_group.items()}
+    cpu = {k: _finite([r["cpu_s"] for r in v]) for k, v in by_group.items()}
+
+    def overhead(ours, theirs, method, base):
+        if theirs is None or not len(theirs) or not len(ours) or method == base or _mean(theirs) <= 0:
+            return float("nan")
+        return (_mean(ours) - _mean(theirs)) / _mean(theirs) * 100
+
     for (task, method), w in wall.items():
         base = parent_of(method)
-        wb = wall.get((task, base))
         gh = _finite([r["gpu_hours"] for r in by_group[(task, method)]])
+        c = cpu[(task, method)]
         ov.append({"Task": task, "Method": method, "Runs": len(w), "Wall s mean": _mean(w),
                    "Wall s sd": float(np.std(w, ddof=1)) if len(w) > 1 else float("nan"),
-                   "Overhead vs base %": (_mean(w) - _mean(wb)) / _mean(wb) * 100
-                   if wb is not None and len(wb) and len(w) and method != base and _mean(wb) > 0 else float("nan"),
+                   "Overhead vs base %": overhead(w, wall.get((task, base)), method, base),
+                   "CPU s mean": _mean(c) if len(c) else float("nan"), "CPU runs": len(c),
+                   "CPU overhead vs base %": overhead(c, cpu.get((task, base)), method, base),
                    "GPU-hours mean": _mean(gh) if len(gh) else float("nan")})
     gpu_note = ("GPU-hours: wall-clock of runs with --device cuda (GPU-hours sampled by nvidia-smi are in the grid "
                 "manifest)" if any(math.isfinite(r["gpu_hours"]) for r in per_run) else
                 "no GPU: every run used the CPU, GPU-hours not applicable")
+    cpu_all = _finite([r["cpu_s"] for r in per_run])
+    wall_all = _finite([r["wall_s"] for r in per_run])
     md_parts.append(save_table("overhead", ov, list(ov[0]), f"Overhead (Sec. IV-H): wall-clock from first reset to "
-                               f"final update, mean ± sd over seeds; {gpu_note}"))
+                               f"final update, mean ± sd over seeds, and the CPU seconds of the run's process "
+                               f"(summary.json cpu_s; the fairer figure when runs shared a loaded machine); "
+                               f"{gpu_note}"))
+    md_parts.append(f"Compute of the runs used: {len(per_run)} runs, {wall_all.sum() / 3600:.2f} wall-clock hours; "
+                    f"{cpu_all.sum() / 3600:.2f} CPU-hours measured for the {len(cpu_all)} runs that record cpu_s"
+                    + (f" (the other {len(per_run) - len(cpu_all)} ran before it was recorded)"
+                       if len(cpu_all) < len(per_run) else "") + ".\n")
 
     # ---- figures ---------------------------------------------------------------------------
     if figures:

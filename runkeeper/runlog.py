@@ -156,6 +156,11 @@ def folder_state(folder: Path, args: Any) -> bool:
     return resuming
 
 
+
+def _rounded(x: float) -> float | None:
+    """Seconds for summary.json: 3 decimals, or None where unknown (JSON has no NaN)."""
+    return round(x, 3) if math.isfinite(x) else None
+
 class Run:
     """The lifecycle of one training run: folder, logs, evaluation, early stopping, summary.
 
@@ -199,6 +204,7 @@ class Run:
         self._ep_len: np.ndarray | None = None
         self.t0 = None
         self._elapsed_before = 0.0      # wall-clock of earlier segments of a resumed run
+        self.c0, self._cpu_before = None, 0.0   # the same in CPU seconds of this process
         self._last_step, self._last_time = 0, None
         self.sps = 0.0
         self.bar = None
@@ -211,9 +217,15 @@ class Run:
     def start(self) -> None:
         """Start the wall clock (Sec. IV-H: from the first reset to the final update)."""
         self.t0 = self._last_time = time.perf_counter()
+        self.c0 = time.process_time()
 
     def elapsed(self) -> float:
         return self._elapsed_before + (time.perf_counter() - self.t0 if self.t0 is not None else 0.0)
+
+    def cpu_elapsed(self) -> float:
+        """CPU seconds of the run's process since the first reset (summed over resumed segments):
+        what a run costs whatever else the machine is doing."""
+        return self._cpu_before + (time.process_time() - self.c0 if self.c0 is not None else 0.0)
 
     # ---- checkpoint support ----------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -221,6 +233,7 @@ class Run:
         return {"next_eval": self.next_eval, "eval_history": list(self.eval_history),
                 "stopper": None if self.stopper is None else vars(self.stopper).copy(),
                 "ep_ret": self._ep_ret, "ep_len": self._ep_len, "elapsed": self.elapsed(),
+                "cpu": self.cpu_elapsed(),
                 "should_stop": self.should_stop, "early_stopped": self.early_stopped}
 
     def load_state_dict(self, state: dict, step: int) -> None:
@@ -233,6 +246,7 @@ class Run:
         self.should_stop = state.get("should_stop", False)          # early stopping fired at the checkpoint
         self.early_stopped = state.get("early_stopped", False)
         self._elapsed_before = state["elapsed"]
+        self._cpu_before = state.get("cpu", float("nan"))           # nan: a checkpoint from before cpu_s
         for log in (self.evals, self.train):
             log.truncate_after(step)
         self._last_step = step
@@ -327,7 +341,7 @@ class Run:
         evals = [m for _, m in self.eval_history]
         summary = {"status": status, "reason": reason, "final_score": float(np.mean(evals[-5:])) if evals else None,
                    "budget": self.total, "budget_used": int(step), "early_stopped": self.early_stopped,
-                   "wall_s": round(wall, 3), "evaluations": len(evals), "algo": self.args.algo,
+                   "wall_s": round(wall, 3), "cpu_s": _rounded(self.cpu_elapsed()), "evaluations": len(evals), "algo": self.args.algo,
                    "task": self.task.name, "seed": self.args.seed, **extra}
         strict = status == "finished"
         self.close(strict)

@@ -58,7 +58,10 @@ def same_run(a: Path, b: Path) -> None:
     assert steps == sorted(set(steps)), steps
     assert ev_a == ev_b
     assert read_csv(a / "train.csv", ("sps",)) == read_csv(b / "train.csv", ("sps",))
-    assert json.loads((b / "summary.json").read_text())["status"] == "finished"
+    summary = json.loads((b / "summary.json").read_text())
+    assert summary["status"] == "finished"
+    # CPU seconds of the process, over every segment of a resumed run (the checkpoint carries them)
+    assert isinstance(summary["cpu_s"], float) and 0 < summary["cpu_s"] < 10 * summary["wall_s"] + 10
 
 
 def start_and_wait_for_checkpoint(cmd, folder: Path, timeout=60.0):
