@@ -59,28 +59,47 @@ def _git(*args: str) -> str | None:
     return done.stdout if done.returncode == 0 else None
 
 
+def _golden_rows(text: str) -> tuple[list[str], list[list[str]]]:
+    import csv
+    import io
+    rows = list(csv.reader(io.StringIO(text)))
+    return (rows[0], rows[1:]) if rows else ([], [])
+
+
+def _same_numbers(old: str, new: str) -> bool:
+    """The columns both versions of a golden CSV hold are equal (a column added later is not a change
+    of numbers; the time columns are not recorded)."""
+    (h_old, r_old), (h_new, r_new) = _golden_rows(old), _golden_rows(new)
+    common = [c for c in h_old if c in h_new]
+    if not common or len(r_old) != len(r_new):
+        return False
+    io_, in_ = [h_old.index(c) for c in common], [h_new.index(c) for c in common]
+    return all([a[i] for i in io_] == [b[j] for j in in_] for a, b in zip(r_old, r_new))
+
+
 def test_every_committed_run_comes_from_code_that_computes_the_golden_numbers():
-    """A run is kept only if the golden runs of its algorithm are unchanged between its commit and
-    HEAD: a commit that changes an algorithm's numbers re-records its golden files, and then the
-    runs made before it must be rerun (issue: every run of the bundle from code with the same numbers)."""
+    """A run is kept only if the golden runs of its algorithm give the same numbers at its commit and
+    at HEAD: a commit that changes an algorithm's numbers re-records its golden files, and then the
+    runs made before it must be rerun (every run of the bundle from code with the same numbers)."""
     if _git("rev-parse", "HEAD") is None:
         pytest.skip("not a git checkout")
     cases = sorted(p.name for p in (ROOT / "tests" / "golden").iterdir() if p.is_dir())
-    checked = {}
+    checked = set()
     for cfg in sorted(BUNDLE.glob("*/*/seed*/config.json")):
         meta = json.loads(cfg.read_text())
         commit = str(meta.get("git_commit", "")).split("+")[0]
         algo = meta["args"]["algo"]
-        key = (commit, algo)
-        if key in checked:
+        if (commit, algo) in checked:
             continue
         assert _git("cat-file", "-e", commit + "^{commit}") is not None, f"{cfg}: commit {commit!r} is unknown"
         mine = [c for c in cases if c.startswith(algo + "-")]
         assert mine, f"no golden run pins {algo}"
         for case in mine:
-            if _git("cat-file", "-e", f"{commit}:tests/golden/{case}") is None:
-                assert commit in BEFORE_GOLDEN, f"{cfg}: {commit[:7]} predates the golden runs and is not verified"
-                continue
-            changed = _git("diff", "--name-only", commit, "HEAD", "--", f"tests/golden/{case}")
-            assert changed == "", f"{cfg}: {algo}'s numbers changed after {commit[:7]} ({changed.split()}); rerun it"
-        checked[key] = True
+            for name in ("evals.csv", "train.csv"):
+                old = _git("show", f"{commit}:tests/golden/{case}/{name}")
+                if old is None:
+                    assert commit in BEFORE_GOLDEN, f"{cfg}: {commit[:7]} predates the golden runs and is not verified"
+                    continue
+                now = (ROOT / "tests" / "golden" / case / name).read_text()
+                assert _same_numbers(old, now), f"{cfg}: {algo}'s numbers ({case}/{name}) changed after {commit[:7]}; rerun it"
+        checked.add((commit, algo))
