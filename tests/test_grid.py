@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -202,36 +203,37 @@ def test_a_failed_run_is_run_again_fresh(fake, tmp_path):
     assert json.loads(summary.read_text())["status"] == "finished"
 
 
+def grid_process(fake, tmp_path, seeds: str) -> tuple[Path, list[str]]:
+    """A runs folder and the command line of a grid of ppo on task T run in a process of its own."""
+    out = tmp_path / "runs"
+    out.mkdir()
+    code = "import sys; from protocol import grid; sys.exit(grid.main(sys.argv[1:]))"
+    return out, [sys.executable, "-c", code, "--algo", "ppo", "--env", "T", "--seeds", seeds, "--workers", "1",
+                 "--out", str(out), "--entry", str(fake)]
+
+
 def test_a_run_outlives_its_killed_grid_without_a_broken_pipe(fake, tmp_path):
     """The runs write to files, not to the grid's pipes: a SIGKILLed grid does not take its running
     runs down with a BrokenPipeError at their next print (they were marked failed that way)."""
     import select
-    out = tmp_path / "runs"
-    out.mkdir()
-    code = "import sys; from protocol import grid; sys.exit(grid.main(sys.argv[1:]))"
-    args = [sys.executable, "-c", code, "--algo", "ppo", "--env", "T", "--seeds", "5", "--workers", "1",
-            "--out", str(out), "--entry", str(fake)]
-    env = {**__import__("os").environ, "FAKE_ORPHAN_SEED": "5"}
+    out, args = grid_process(fake, tmp_path, "5")
+    env = {**os.environ, "FAKE_ORPHAN_SEED": "5"}
     killed = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert killed.returncode == -9
     pid = int((out / "orphan.pid").read_text())
     try:
-        fd = __import__("os").pidfd_open(pid)            # wait for a process that is not our child
+        fd = os.pidfd_open(pid)            # wait for a process that is not our child
     except ProcessLookupError:
         pass                                             # it has ended already
     else:
         assert select.select([fd], [], [], 60)[0], "the orphaned run did not end within 60 s"
-        __import__("os").close(fd)
+        os.close(fd)
     assert json.loads((out / "T" / "ppo" / "seed5" / "summary.json").read_text())["status"] == "finished"
 
 
 def test_sigterm_to_the_grid_stops_its_runs_unfinished_and_the_same_command_continues(fake, tmp_path):
-    out = tmp_path / "runs"
-    out.mkdir()
-    code = "import sys; from protocol import grid; sys.exit(grid.main(sys.argv[1:]))"
-    args = [sys.executable, "-c", code, "--algo", "ppo", "--env", "T", "--seeds", "3", "--workers", "1",
-            "--out", str(out), "--entry", str(fake)]
-    env = {**__import__("os").environ, "FAKE_TERM_SEED": "3"}
+    out, args = grid_process(fake, tmp_path, "3")
+    env = {**os.environ, "FAKE_TERM_SEED": "3"}
     stopped = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert stopped.returncode == 128 + 15, stopped.stdout + stopped.stderr
     assert "SIGTERM: 1 running run(s) stopped with a checkpoint" in stopped.stderr
