@@ -491,13 +491,41 @@ DETAIL_COLS = ["family", "holm_m", "primary", "kind", "task", "paper_task", "dom
                "base_stab", "h_stab", "d_stab_pct", "d_stab_lo", "d_stab_hi", "p_perm_stab", "adj_p_stab",
                "return_range", "small_scale", "notes"]
 PER_RUN_COLS = ["task", "domain", "method", "algo", "tag", "seed", "steps_to_80", "crossed", "threshold",
-                "final_score", "budget", "budget_used", "early_stopped", "evaluations", "wall_s", "gpu_hours",
+                "final_score", "budget", "budget_used", "early_stopped", "evaluations", "wall_s", "cpu_s", "gpu_hours",
                 "status", "path"]
 TESTS_HEAD = ["Family", "Task", "Pair", "n base", "n H", "n paired", "p Welch steps", "adj p steps",
               "p Wilcoxon steps", "adj p Wilcoxon steps", "p Welch final", "adj p final", "p Wilcoxon final",
               "adj p Wilcoxon final", "p perm stab", "adj p stab"]
 ABLATION_HEAD = ["Task", "Pair", "Variant", "Method", "n", "Steps80 med", "ΔSteps80 %", "Final mean", "ΔFinal %",
                  "ΔFinal abs", "Stab", "ΔStab %", "Adj p steps", "Adj p final", "Adj p stab", "Holm family (m)"]
+
+
+VS_PAPER_COLS = ["task", "pair", "n_base", "n_h"] + [f"{k}{x}" for k in ("d_steps_pct", "d_final_pct", "d_stab_pct")
+                                                   for x in ("", "_lo", "_hi", "_adj_p", "_paper")] + ["paper_figure"]
+VS_PAPER_MD = ["Task", "Pair", "n", "ΔSteps80 % [95% CI]", "adj p", "paper", "ΔFinal % [95% CI]", "adj p ",
+               "paper ", "ΔStab % [95% CI]", "adj p  ", "paper  ", "paper's figure"]
+
+
+def vs_paper_rows(pairs: Iterable[dict]) -> list[dict]:
+    """One row per measured pair: its three Δ% with CIs and adjusted p beside the paper's numbers."""
+    from protocol.paper_numbers import paper_figure
+    rows = []
+    for c in sorted(pairs, key=lambda c: (c["task"], c["pair"])):
+        what, deltas, paper_p = paper_figure(c["task"], c["pair"], c["domain"])
+        row = {"task": c["task"], "pair": c["pair"], "n_base": c["n_base"], "n_h": c["n_h"], "paper_figure": what,
+               "Task": c["task"], "Pair": c["pair"], "n": f"{c['n_base']}/{c['n_h']}", "paper's figure": what}
+        for k, (key, adj, lo, hi) in enumerate((("d_steps_pct", "adj_p_steps", "d_steps_lo", "d_steps_hi"),
+                                                ("d_final_pct", "adj_p_final", "d_final_lo", "d_final_hi"),
+                                                ("d_stab_pct", "adj_p_stab", "d_stab_lo", "d_stab_hi"))):
+            row.update({key: c[key], f"{key}_lo": c[lo], f"{key}_hi": c[hi], f"{key}_adj_p": c[adj],
+                        f"{key}_paper": deltas[k]})
+            sp = " " * k
+            row[("ΔSteps80 % [95% CI]", "ΔFinal % [95% CI]", "ΔStab % [95% CI]")[k]] = (
+                f"{_fmt(c[key])} [{_fmt(c[lo])}, {_fmt(c[hi])}]")
+            row[f"adj p{sp}"] = _fmt(c[adj], 3)
+            row[f"paper{sp}"] = _fmt(deltas[k]) + (f" (p {paper_p[k]:.1f})" if paper_p is not None else "")
+        rows.append(row)
+    return rows
 
 
 def _table3_rows(comps: Iterable[dict]) -> list[dict]:
@@ -695,6 +723,12 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
         if cs:
             md_parts.append(save_table(f"table{num}", _table3_rows(cs), TABLE3_HEAD, f"Table {num} — {title}; {cap3}",
                                        digits=_pct_digits(TABLE3_HEAD)))
+    if pairs:
+        md_parts.append(save_table("table_vs_paper", vs_paper_rows(pairs), VS_PAPER_COLS,
+                                   "Measured beside the paper — each pair's Δ% with its 95% CI (bootstrap over "
+                                   f"the runs) and Holm-adjusted p ({cap3}), next to the paper's figure for the same "
+                                   "pair (Tables 3a-3d), its larger task, or its domain median / aggregate "
+                                   "(protocol/paper_numbers.py)", md_cols=VS_PAPER_MD))
     for kind, title in (("pbrs-ppo", "Secondary: PBRS-PPO vs PPO"), ("rnd-ppo", "Secondary: RND-PPO vs PPO"),
                         ("ablation", "Ablations (each variant vs the base algorithm)")):
         cs = [c for c in comps if c["kind"] == kind]
@@ -834,20 +868,36 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
     # ---- overhead (Sec. IV-H) --------------------------------------------------------------
     ov = []
     wall = {k: _finite([r["wall_s"] for r in v]) for k, v in by_group.items()}
+    cpu = {k: _finite([r["cpu_s"] for r in v]) for k, v in by_group.items()}
+
+    def overhead(ours, theirs, method, base):
+        if theirs is None or not len(theirs) or not len(ours) or method == base or _mean(theirs) <= 0:
+            return float("nan")
+        return (_mean(ours) - _mean(theirs)) / _mean(theirs) * 100
+
     for (task, method), w in wall.items():
         base = parent_of(method)
-        wb = wall.get((task, base))
         gh = _finite([r["gpu_hours"] for r in by_group[(task, method)]])
+        c = cpu[(task, method)]
         ov.append({"Task": task, "Method": method, "Runs": len(w), "Wall s mean": _mean(w),
                    "Wall s sd": float(np.std(w, ddof=1)) if len(w) > 1 else float("nan"),
-                   "Overhead vs base %": (_mean(w) - _mean(wb)) / _mean(wb) * 100
-                   if wb is not None and len(wb) and len(w) and method != base and _mean(wb) > 0 else float("nan"),
+                   "Overhead vs base %": overhead(w, wall.get((task, base)), method, base),
+                   "CPU s mean": _mean(c) if len(c) else float("nan"), "CPU runs": len(c),
+                   "CPU overhead vs base %": overhead(c, cpu.get((task, base)), method, base),
                    "GPU-hours mean": _mean(gh) if len(gh) else float("nan")})
     gpu_note = ("GPU-hours: wall-clock of runs with --device cuda (GPU-hours sampled by nvidia-smi are in the grid "
                 "manifest)" if any(math.isfinite(r["gpu_hours"]) for r in per_run) else
                 "no GPU: every run used the CPU, GPU-hours not applicable")
+    cpu_all = _finite([r["cpu_s"] for r in per_run])
+    wall_all = _finite([r["wall_s"] for r in per_run])
     md_parts.append(save_table("overhead", ov, list(ov[0]), f"Overhead (Sec. IV-H): wall-clock from first reset to "
-                               f"final update, mean ± sd over seeds; {gpu_note}"))
+                               f"final update, mean ± sd over seeds, and the CPU seconds of the run's process "
+                               f"(summary.json cpu_s; the fairer figure when runs shared a loaded machine); "
+                               f"{gpu_note}"))
+    md_parts.append(f"Compute of the runs used: {len(per_run)} runs, {wall_all.sum() / 3600:.2f} wall-clock hours; "
+                    f"{cpu_all.sum() / 3600:.2f} CPU-hours measured for the {len(cpu_all)} runs that record cpu_s"
+                    + (f" (the other {len(per_run) - len(cpu_all)} ran before it was recorded)"
+                       if len(cpu_all) < len(per_run) else "") + ".\n")
 
     # ---- figures ---------------------------------------------------------------------------
     if figures:

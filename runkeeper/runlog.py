@@ -124,6 +124,43 @@ class EarlyStopper:
         return step - self.best_step >= self.patience
 
 
+RUN_FILES = ("evals.csv", "train.csv", "summary.json", "audit.jsonl", "checkpoint.pt")
+
+
+def folder_state(folder: Path, args: Any) -> bool:
+    """Whether a run in ``folder`` continues from its checkpoint (True) or starts (False); reads, never
+    writes.  A folder whose run ended (summary.json: finished, failed or unreadable) is refused unless
+    ``--fresh`` says to start over, so that a finished run is never replaced by accident; ``--resume``
+    without a checkpoint is refused.  Raises ``UsageError`` with one line naming the folder."""
+    from runkeeper.checkpoint import CHECKPOINT_FILE
+    from runkeeper.cli import UsageError
+    folder = Path(folder)
+    fresh = bool(getattr(args, "fresh", False))
+    summary_path = folder / "summary.json"
+    if summary_path.exists() and not fresh:
+        try:
+            status = json.loads(summary_path.read_text())
+            status = status.get("status", "unknown") if isinstance(status, dict) else "unreadable"
+        except (OSError, ValueError):
+            status = "unreadable"
+        if status == "finished":
+            raise UsageError(f"--out: {folder} holds a finished run (summary.json); pass --fresh to start it "
+                             "over, or choose another --out or --tag")
+        kept = "; its last good checkpoint is kept" if (folder / CHECKPOINT_FILE).exists() else ""
+        raise UsageError(f"--out: {folder} holds a run that ended with status {status!r} (see its "
+                         f"summary.json{kept}); pass --fresh to start over")
+    # a checkpoint without summary.json is an interrupted run: continue it unless --fresh
+    resuming = (folder / CHECKPOINT_FILE).is_file() and not fresh
+    if getattr(args, "resume", False) and not resuming:
+        raise UsageError(f"--resume: {folder} has no checkpoint to resume from")
+    return resuming
+
+
+
+def _rounded(x: float) -> float | None:
+    """Seconds for summary.json: 3 decimals, or None where unknown (JSON has no NaN)."""
+    return round(x, 3) if math.isfinite(x) else None
+
 class Run:
     """The lifecycle of one training run: folder, logs, evaluation, early stopping, summary.
 
@@ -133,33 +170,16 @@ class Run:
     losses, and ``finish(step)`` at the end.  ``should_stop`` turns True when early stopping fires.
     """
 
-    def __init__(self, args: Any, task, metrics: Sequence[str] = ()):
+    def __init__(self, args: Any, task, metrics: Sequence[str] = (), resuming: bool | None = None):
         self.args = args
         self.task = task
         self.total = int(args.total_steps)
         self.dir = run_dir(args.out, task.name, args.algo, args.seed, getattr(args, "tag", ""))
+        # the Keeper decides (and checks the checkpoint) before it creates the Run; alone, the Run decides
+        self.resuming = folder_state(self.dir, args) if resuming is None else resuming
         self.dir.mkdir(parents=True, exist_ok=True)
-        from runkeeper.checkpoint import CHECKPOINT_FILE
-        fresh = getattr(args, "fresh", False)
-        summary_path = self.dir / "summary.json"
-        if summary_path.exists() and not fresh:
-            try:
-                status = json.loads(summary_path.read_text()).get("status", "unknown")
-            except (OSError, ValueError):
-                status = "unreadable"
-            if status != "finished":
-                from runkeeper.cli import UsageError
-                raise UsageError(f"--out: {self.dir} holds a run that ended with status {status!r} (see its "
-                                 "summary.json; its last good checkpoint is kept); pass --fresh to start over")
-            print(f"note: {self.dir} held a finished run; starting it over", file=sys.stderr)
-            fresh = True
-        # a checkpoint without summary.json is an interrupted run: continue it unless --fresh
-        self.resuming = (self.dir / CHECKPOINT_FILE).exists() and not fresh
-        if getattr(args, "resume", False) and not self.resuming:
-            from runkeeper.cli import UsageError
-            raise UsageError(f"--resume: {self.dir} has no checkpoint to resume from")
-        if not self.resuming:
-            for name in ("evals.csv", "train.csv", "summary.json", "audit.jsonl", CHECKPOINT_FILE):
+        if not self.resuming:               # only now, with every input checked: the old files go
+            for name in RUN_FILES:
                 (self.dir / name).unlink(missing_ok=True)
         config = {"args": dataclasses.asdict(args) if dataclasses.is_dataclass(args) else vars(args),
                   "task": {"name": task.name, "gym_id": task.gym_id, "domain": task.domain,
@@ -178,11 +198,13 @@ class Run:
         self.stopper = EarlyStopper(max(1, int(args.patience_frac * self.total))) if args.early_stop else None
         self.should_stop = False
         self.early_stopped = False
+        self.summary_written = False
         self._eval_envs = None
         self._ep_ret: np.ndarray | None = None
         self._ep_len: np.ndarray | None = None
         self.t0 = None
         self._elapsed_before = 0.0      # wall-clock of earlier segments of a resumed run
+        self.c0, self._cpu_before = None, 0.0   # the same in CPU seconds of this process
         self._last_step, self._last_time = 0, None
         self.sps = 0.0
         self.bar = None
@@ -195,9 +217,15 @@ class Run:
     def start(self) -> None:
         """Start the wall clock (Sec. IV-H: from the first reset to the final update)."""
         self.t0 = self._last_time = time.perf_counter()
+        self.c0 = time.process_time()
 
     def elapsed(self) -> float:
         return self._elapsed_before + (time.perf_counter() - self.t0 if self.t0 is not None else 0.0)
+
+    def cpu_elapsed(self) -> float:
+        """CPU seconds of the run's process since the first reset (summed over resumed segments):
+        what a run costs whatever else the machine is doing."""
+        return self._cpu_before + (time.process_time() - self.c0 if self.c0 is not None else 0.0)
 
     # ---- checkpoint support ----------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -205,6 +233,7 @@ class Run:
         return {"next_eval": self.next_eval, "eval_history": list(self.eval_history),
                 "stopper": None if self.stopper is None else vars(self.stopper).copy(),
                 "ep_ret": self._ep_ret, "ep_len": self._ep_len, "elapsed": self.elapsed(),
+                "cpu": self.cpu_elapsed(),
                 "should_stop": self.should_stop, "early_stopped": self.early_stopped}
 
     def load_state_dict(self, state: dict, step: int) -> None:
@@ -217,6 +246,7 @@ class Run:
         self.should_stop = state.get("should_stop", False)          # early stopping fired at the checkpoint
         self.early_stopped = state.get("early_stopped", False)
         self._elapsed_before = state["elapsed"]
+        self._cpu_before = state.get("cpu", float("nan"))           # nan: a checkpoint from before cpu_s
         for log in (self.evals, self.train):
             log.truncate_after(step)
         self._last_step = step
@@ -302,19 +332,39 @@ class Run:
 
     # ---- the end ---------------------------------------------------------------------------
     def finish(self, step: int, status: str = "finished", reason: str = "", **extra: Any) -> dict:
-        """Close the logs and write summary.json atomically (the mark of a finished run)."""
+        """Close the logs and write summary.json atomically (the mark of a finished run).
+
+        For a failed run, an error writing the logs' last bytes or summary.json itself (a full disk)
+        is not raised: ``summary_written`` then says False and the caller says so."""
         wall = self.elapsed()
         self._progress(step, force=True)
         evals = [m for _, m in self.eval_history]
         summary = {"status": status, "reason": reason, "final_score": float(np.mean(evals[-5:])) if evals else None,
                    "budget": self.total, "budget_used": int(step), "early_stopped": self.early_stopped,
-                   "wall_s": round(wall, 3), "evaluations": len(evals), "algo": self.args.algo,
+                   "wall_s": round(wall, 3), "cpu_s": _rounded(self.cpu_elapsed()), "evaluations": len(evals), "algo": self.args.algo,
                    "task": self.task.name, "seed": self.args.seed, **extra}
-        self.evals.close()
-        self.train.close()
+        strict = status == "finished"
+        self.close(strict)
+        try:
+            write_json_atomic(self.dir / "summary.json", summary)
+            self.summary_written = True
+        except OSError:
+            self.summary_written = False
+            if strict:
+                raise
+        return summary
+
+    def close(self, strict: bool = True) -> None:
+        """Close the logs, the evaluation envs and the progress bar (again: nothing happens).  With
+        ``strict`` False an error flushing a log (a full disk) is ignored: the run is failing already."""
+        for log in (self.evals, self.train):
+            try:
+                log.close()
+            except OSError:
+                if strict:
+                    raise
         if self._eval_envs is not None:
             self._eval_envs.close()
+            self._eval_envs = None
         if self.bar is not None:
             self.bar.close()
-        write_json_atomic(self.dir / "summary.json", summary)
-        return summary

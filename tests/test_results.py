@@ -1,0 +1,105 @@
+"""The committed results bundle (results/small, README "Results"): the report rebuilt from the
+committed run folders gives the committed tables byte for byte, and every committed run is one the
+study's command would have made (same flags as ``--protocol small``, finished, from a commit whose
+numbers the golden runs pin)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from protocol import grid, report
+
+ROOT = Path(__file__).resolve().parents[1]
+BUNDLE = ROOT / "results" / "small"
+TABLES = ("table2_aggregate.csv", "table3_domains.csv", "table_tests.csv", "table_ablation.csv", "per_run.csv",
+          "table_vs_paper.csv")
+
+pytestmark = pytest.mark.skipif(not (BUNDLE / "report").is_dir(), reason="no results bundle committed")
+
+
+def test_the_report_rebuilt_from_the_committed_runs_gives_the_committed_tables(tmp_path):
+    report.build(BUNDLE, tmp_path, figures=False)
+    for name in TABLES:
+        committed = BUNDLE / "report" / name
+        assert committed.exists(), f"{name} is missing from the bundle: python run.py --report results/small"
+        assert (tmp_path / name).read_text() == committed.read_text(), (
+            f"{name} differs from a fresh report of results/small: rerun "
+            "python run.py --report results/small --report-out results/small/report and commit it")
+
+
+def test_every_committed_run_is_a_finished_run_of_the_small_protocol():
+    jobs, _ = grid.protocol_jobs("small", None, ())
+    expected = {job.folder(BUNDLE): job for job in jobs}
+    folders = [p.parent for p in BUNDLE.glob("*/*/seed*/config.json")]
+    assert folders, "results/small holds no run"
+    for folder in folders:
+        job = expected.get(folder)
+        assert job is not None, f"{folder} is not a run of --protocol small"
+        summary = folder / "summary.json"
+        if summary.exists():                      # an unfinished run may sit there while the study goes on
+            status = json.loads(summary.read_text()).get("status")
+            if status == "finished":
+                assert grid.done_status(job, BUNDLE) == (True, ""), folder
+            assert (folder / "evals.csv").exists()
+
+
+#: commits older than the golden runs (tests/golden/, added by 273e1f4) whose numbers are known to be
+#: theirs: 273e1f4 added only the golden files on top of f5708ad
+BEFORE_GOLDEN = {"f5708ad953ce80f1a0f19bde4af200a1b1f43c50"}
+
+
+def _git(*args: str) -> str | None:
+    import subprocess
+    try:
+        done = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout if done.returncode == 0 else None
+
+
+def _golden_rows(text: str) -> tuple[list[str], list[list[str]]]:
+    import csv
+    import io
+    rows = list(csv.reader(io.StringIO(text)))
+    return (rows[0], rows[1:]) if rows else ([], [])
+
+
+def _same_numbers(old: str, new: str) -> bool:
+    """The columns both versions of a golden CSV hold are equal (a column added later is not a change
+    of numbers; the time columns are not recorded)."""
+    (h_old, r_old), (h_new, r_new) = _golden_rows(old), _golden_rows(new)
+    common = [c for c in h_old if c in h_new]
+    if not common or len(r_old) != len(r_new):
+        return False
+    io_, in_ = [h_old.index(c) for c in common], [h_new.index(c) for c in common]
+    return all([a[i] for i in io_] == [b[j] for j in in_] for a, b in zip(r_old, r_new))
+
+
+def test_every_committed_run_comes_from_code_that_computes_the_golden_numbers():
+    """A run is kept only if the golden runs of its algorithm give the same numbers at its commit and
+    at HEAD: a commit that changes an algorithm's numbers re-records its golden files, and then the
+    runs made before it must be rerun (every run of the bundle from code with the same numbers)."""
+    if _git("rev-parse", "HEAD") is None:
+        pytest.skip("not a git checkout")
+    cases = sorted(p.name for p in (ROOT / "tests" / "golden").iterdir() if p.is_dir())
+    checked = set()
+    for cfg in sorted(BUNDLE.glob("*/*/seed*/config.json")):
+        meta = json.loads(cfg.read_text())
+        commit = str(meta.get("git_commit", "")).split("+")[0]
+        algo = meta["args"]["algo"]
+        if (commit, algo) in checked:
+            continue
+        assert _git("cat-file", "-e", commit + "^{commit}") is not None, f"{cfg}: commit {commit!r} is unknown"
+        mine = [c for c in cases if c.startswith(algo + "-")]
+        assert mine, f"no golden run pins {algo}"
+        for case in mine:
+            for name in ("evals.csv", "train.csv"):
+                old = _git("show", f"{commit}:tests/golden/{case}/{name}")
+                if old is None:
+                    assert commit in BEFORE_GOLDEN, f"{cfg}: {commit[:7]} predates the golden runs and is not verified"
+                    continue
+                now = (ROOT / "tests" / "golden" / case / name).read_text()
+                assert _same_numbers(old, now), f"{cfg}: {algo}'s numbers ({case}/{name}) changed after {commit[:7]}; rerun it"
+        checked.add((commit, algo))
