@@ -120,6 +120,7 @@ def make_parts(algo: str, args, task) -> Parts:
     env = task.make_env(train=True, with_predicates=False)
     obs_space, act_space = env.observation_space, env.action_space
     env.close()
+    act_space.seed(0)                                  # the same random batch on every call (bench/compile.py)
     n = args.num_envs
     if algo in ("ppo", "a2c"):
         net = ActorCritic(obs_space, act_space, task.network)
