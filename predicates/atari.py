@@ -3,7 +3,8 @@
 Observation: the console's 128 RAM bytes (uint8), the "RAM" setting of Sec. V-A, with the ALE v5
 defaults written out: frame-skip 4 and sticky actions with p = 0.25.  Training clips the native
 reward to [-1, 1] (Sec. V-A "Reward normalization"; docs/design.md §2 shapes the *clipped* reward);
-evaluation envs are built without the clip.
+evaluation envs are built without the clip.  Games with FIRE in their action set get FIRE pressed on
+reset and after a lost life (``FireOnReset``), in training and evaluation.
 
 Budgets (Sec. IV-E / V-C): 10 M emulator frames = 2.5 M agent steps at frame-skip 4; evaluation
 every 100 k frames = 25 k agent steps, 20 deterministic episodes.
@@ -242,20 +243,68 @@ class MontezumaPredicates(AtariPredicates):
 # Tasks
 # --------------------------------------------------------------------------------------------
 
-def _clip_reward(r):
-    return float(np.clip(r, -1.0, 1.0))
+#: games whose ball waits for FIRE, with the RAM test "still waiting" (Breakout: the ball's y byte
+#: 101 reads 0 until the ball is served, found by driving the game); a FIRE that sticky actions
+#: swallowed (about 1 in 300) is then pressed again
+FIRE_WAITING = {"ALE/Breakout-v5": lambda ram: int(ram[101]) == 0}
+#: at most this many FIRE presses per reset or lost life
+MAX_FIRE = 8
+
+
+class FireOnReset(gym.Wrapper):
+    """Press FIRE at the start of an episode and after every lost life, for games whose action set
+    has FIRE (the standard Atari wrappers do it on reset; here on a lost life too, as no
+    episodic-life wrapper turns a life loss into a reset).  Without it a policy that never presses
+    FIRE leaves Breakout's ball waiting until the 27,000-step time limit.  The presses are emulator
+    steps inside one agent step: their rewards are added to that step's, and an episode that ends
+    during them ends that step.  Applied to training and evaluation envs alike."""
+
+    def __init__(self, env: gym.Env, gym_id: str = ""):
+        super().__init__(env)
+        self.fire = list(env.unwrapped.get_action_meanings()).index("FIRE")
+        self.waiting = FIRE_WAITING.get(gym_id)
+        self._lives = 0
+
+    def _press(self):
+        """FIRE until the game no longer waits (or once, for a game without a waiting test)."""
+        reward, terminated, truncated = 0.0, False, False
+        for _ in range(MAX_FIRE):
+            obs, r, terminated, truncated, info = self.env.step(self.fire)
+            reward += float(r)
+            if terminated or truncated or self.waiting is None or not self.waiting(ram_of(self.env)):
+                break
+        return obs, reward, terminated, truncated, info
+
+    def reset(self, **kwargs):
+        self.env.reset(**kwargs)
+        obs, _, terminated, truncated, info = self._press()
+        if terminated or truncated:                  # cannot happen in these games; start afresh
+            obs, info = self.env.reset()
+        self._lives = lives_of(self.env)
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        lives = lives_of(self.env)
+        if lives < self._lives and not (terminated or truncated):
+            obs, extra, terminated, truncated, info = self._press()
+            reward = float(reward) + extra
+        self._lives = lives_of(self.env)
+        return obs, reward, terminated, truncated, info
 
 
 def make_atari(gym_id: str, train: bool) -> gym.Env:
-    """``ALE/<Game>-v5`` on RAM with frame-skip 4 and sticky actions 0.25 (Sec. V-A); training envs
-    clip the reward to [-1, 1], evaluation envs keep the native score."""
+    """``ALE/<Game>-v5`` on RAM with frame-skip 4 and sticky actions 0.25 (Sec. V-A), FIRE pressed on
+    reset and after a lost life where the game has FIRE.  The reward clip of training envs is added
+    by ``Task.make_env`` (``reward_clip``), after the episode statistics, so that those count the
+    native score."""
     import ale_py  # imported here so that importing the registry stays fast
 
     gym.register_envs(ale_py)
     env = gym.make(gym_id, obs_type="ram", frameskip=4, repeat_action_probability=0.25,
                    full_action_space=False)
-    if train:
-        env = gym.wrappers.TransformReward(env, _clip_reward)
+    if "FIRE" in env.unwrapped.get_action_meanings():
+        env = FireOnReset(env, gym_id)
     return env
 
 

@@ -17,14 +17,19 @@ DISCRETE_ALGOS = acting_in("discrete")          # from the one registry of names
 CONTINUOUS_ALGOS = acting_in("continuous")
 
 
+def clip_reward(r) -> float:
+    """Atari's training reward: the native reward clipped to [-1, 1] (Sec. V-A, docs/design.md §2)."""
+    return float(min(1.0, max(-1.0, float(r))))
+
+
 @dataclass(frozen=True)
 class Task:
     """One task of the protocol.  Budgets and schedules are in *agent steps* (env.step calls)."""
 
     name: str                                   # paper name ("Pong-RAM") or a gymnasium id
     gym_id: str                                 # the gymnasium id actually made ("ALE/Pong-v5")
-    build: Callable[[bool], gym.Env]            # build(train) -> env with the task's wrappers;
-                                                # train=True adds training-only wrappers (reward clip)
+    build: Callable[[bool], gym.Env]            # build(train) -> env with the task's wrappers
+                                                # (make_env adds the statistics and the reward clip)
     domain: str                                 # atari | grid | procgen | box2d | classic
     action: str                                 # discrete | continuous
     network: str                                # mlp | cnn (Sec. IV-D backbones)
@@ -49,11 +54,16 @@ class Task:
 
     def make_env(self, train: bool = True, alpha: Sequence[float] | None = None,
                  with_predicates: bool = True) -> gym.Env:
-        """A fresh env: the task's wrappers, then the predicate wrapper (Phi, safety, lookahead).
+        """A fresh env: the task's wrappers, gymnasium's episode statistics (``info["episode"]`` at an
+        episode's end: the return and length train.csv logs), on a training env the reward clip
+        where the task has one (Atari), then the predicate wrapper (Phi, safety, lookahead).  The
+        statistics come before the clip, so they count the native score.
 
         Seed it through its first ``reset(seed=...)`` (the vector env does that).
         """
-        env = self.build(train)
+        env = gym.wrappers.RecordEpisodeStatistics(self.build(train))
+        if train and self.reward_clip:
+            env = gym.wrappers.TransformReward(env, clip_reward)
         if with_predicates:
             preds = self.predicates()
             env = PredicateWrapper(env, preds, alpha if alpha is not None else self.default_alpha)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -132,11 +133,97 @@ def test_atari_score_bytes_follow_native_reward(name):
 def test_atari_train_clips_reward_eval_does_not():
     task = all_tasks()["SpaceInvaders-RAM"]
     for train in (True, False):
-        env = task.build(train)
+        env = task.make_env(train, with_predicates=False)
         env.reset(seed=0)
         rng = np.random.default_rng(0)
         rewards = [env.step(int(rng.integers(6)))[1] for _ in range(400)]
         assert (max(rewards) <= 1.0) == train
+
+
+def test_atari_episode_statistics_count_the_native_score():
+    """RecordEpisodeStatistics sits under the reward clip: the training env's info["episode"] holds
+    the native return (what the evaluation env, fed the same actions, scores), not the clipped sum."""
+    task = all_tasks()["SpaceInvaders-RAM"]
+    episodes = {}
+    for train in (True, False):
+        env = task.make_env(train, with_predicates=False)
+        env.reset(seed=3)
+        rng = np.random.default_rng(3)
+        total = 0.0
+        for _ in range(20_000):
+            _, r, term, trunc, info = env.step(int(rng.integers(6)))
+            total += r
+            if term or trunc:
+                break
+        assert term or trunc
+        episodes[train] = (total, info["episode"]["r"], info["episode"]["l"])
+    clipped, native_train, length = episodes[True]
+    native, native_eval, length_eval = episodes[False]
+    assert native_train == native_eval == native and length == length_eval
+    assert clipped < native                      # SpaceInvaders pays 5-30 a hit: the clip shows
+
+
+# ---------------------------------------------------------------- Atari: FIRE on reset and lost lives
+
+def test_fire_only_where_the_game_has_it():
+    from predicates.atari import FireOnReset
+
+    def wrapped(name):
+        env = all_tasks()[name].build(False)
+        while isinstance(env, gym.Wrapper):
+            if isinstance(env, FireOnReset):
+                return True
+            env = env.env
+        return False
+
+    assert all(wrapped(n) for n in ("Pong-RAM", "Breakout-RAM", "SpaceInvaders-RAM", "Montezuma-RAM"))
+    assert not wrapped("MsPacman-RAM")           # no FIRE in its action set
+
+
+@pytest.mark.parametrize("seed", [0, 82])
+def test_breakout_ball_is_served_on_reset_and_after_each_lost_life(seed):
+    """A policy that never presses FIRE (always NOOP) still plays: the ball is in play (RAM byte 101,
+    its y, is non-zero) right after reset and after every lost life, and all five lives go within a
+    few hundred steps instead of the 27,000-step time limit.  Seed 82 is one where sticky actions
+    swallow the first FIRE, so the wrapper must press again."""
+    from predicates.atari import lives_of, ram_of
+    env = all_tasks()["Breakout-RAM"].make_env(train=False, with_predicates=False)
+    env.reset(seed=seed)
+    assert ram_of(env)[101] != 0
+    lives, steps = lives_of(env), 0
+    while True:
+        _, _, term, trunc, _ = env.step(0)
+        steps += 1
+        if term or trunc:
+            break
+        if lives_of(env) < lives:
+            lives = lives_of(env)
+            assert ram_of(env)[101] != 0, f"ball not served after losing a life at step {steps}"
+    assert term and not trunc and steps < 2_000
+
+
+def test_breakout_first_evaluation_of_an_untrained_policy_is_short(tmp_path):
+    """The issue's stall: evaluation episodes of a policy that never presses FIRE (5 here; the paper
+    has 20).  With FIRE served by the env they end within seconds; the policy raises once the
+    evaluation runs past 2,000 vector steps (without the wrapper it would run 27,000)."""
+    from runkeeper.cli import CommonArgs, resolve
+    from runkeeper.runlog import Run
+    task = all_tasks()["Breakout-RAM"]
+    args = resolve(CommonArgs(algo="ppo", env="Breakout-RAM", total_steps=1000, eval_episodes=5, out=str(tmp_path),
+                              quiet=True), task)
+    run = Run(args, task)
+    run.start()
+    calls = [0]
+
+    def never_fire(obs):
+        calls[0] += 1
+        assert calls[0] <= 2_000, "the evaluation stalls: the ball is never served"
+        return np.zeros(len(obs), dtype=np.int64)
+
+    assert run.maybe_evaluate(0, never_fire)
+    run.finish(0)
+    row = (run.dir / "evals.csv").read_text().splitlines()[1].split(",")
+    assert int(row[6]) == 5 * calls[0]           # eval_steps: 5 sub-envs stepped calls[0] times
 
 
 def test_montezuma_inventory_and_rooms():
