@@ -55,16 +55,30 @@ def load_algorithm(name: str):
 
 
 def explain_main(argv: list[str]) -> int:
-    """``run.py --explain RUN_DIR [--step N | --last K]``: the audit trail in words (Sec. III-D)."""
+    """``run.py --explain RUN_DIR [--step N | --last K]``: the audit trail in words (Sec. III-D);
+    ``--html [--episode K] [--html-out FILE]``: one traced episode as a page (runkeeper/explain_view.py)."""
     from runkeeper.audit import explain
     parser = argparse.ArgumentParser(prog="run.py --explain")
     parser.add_argument("--explain", required=True, metavar="RUN_DIR", help="a run folder with audit.jsonl")
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--step", type=int, help="the records nearest this training step")
     group.add_argument("--last", type=int, default=None, help="the last K records (default 10)")
+    group.add_argument("--html", action="store_true", help="write a page for one traced episode (trace.jsonl)")
+    parser.add_argument("--episode", type=int, default=None, help="with --html: the traced episode (default the last)")
+    parser.add_argument("--html-out", default=None, metavar="FILE", help="with --html: where (default RUN_DIR/explain.html)")
     ns = parser.parse_args(argv)
     if ns.last is not None and ns.last <= 0:
         usage_exit(f"--last: must be a positive number of records, got {ns.last}")
+    if ns.html:
+        from runkeeper.explain_view import TraceError, write_html
+        try:
+            path, episode, n = write_html(ns.explain, ns.html_out, ns.episode)
+        except (TraceError, OSError) as exc:
+            usage_exit(str(exc))
+        print(f"wrote {path}: traced episode {episode}, {n} decisions")
+        return 0
+    if ns.episode is not None or ns.html_out is not None:
+        usage_exit("--episode/--html-out: only with --html")
     try:
         lines = explain(ns.explain, step=ns.step, last=ns.last)
     except FileNotFoundError as exc:

@@ -261,7 +261,7 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
             next_obs, reward, terminated, truncated, info = envs.step(actions)
             global_step += N
             keeper.check(global_step, reward_from_the_env=reward, observation_from_the_env=next_obs)   # the guard
-            keeper.track(reward, terminated, truncated, global_step)
+            keeper.track(reward, terminated, truncated, global_step, info)
             done = np.logical_or(terminated, truncated)
 
             # Alg. 1 l.8: potential-based shaping; Phi(s') = 0 at termination, real final obs at truncation

@@ -251,7 +251,7 @@ def train(args: Args, task) -> dict:
                 next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
                 done = np.logical_or(terminated, truncated)
                 keeper.check(global_step, observation=next_obs, reward=reward)   # not in Alg. 2: the guard
-                keeper.track(reward, terminated, truncated, global_step)
+                keeper.track(reward, terminated, truncated, global_step, info)
 
                 # Alg. 2 l.6: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s))
                 phi_next = next_potential(info, terminated, truncated)

@@ -216,7 +216,7 @@ def train(args: Args, task) -> dict:
                 next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
                 done = np.logical_or(terminated, truncated)
                 keeper.check(global_step, observation=next_obs, reward=reward)   # not in RND-PPO: the guard
-                keeper.track(reward, terminated, truncated, global_step)
+                keeper.track(reward, terminated, truncated, global_step, info)
                 b_rew[t] = torch.as_tensor(reward, dtype=torch.float32, device=device)
                 b_term[t] = torch.as_tensor(terminated, device=device)
                 b_trunc[t] = torch.as_tensor(truncated, device=device)

@@ -326,7 +326,7 @@ def train(args: Args, task) -> dict:
             next_obs, rewards, terminated, truncated, info = envs.step(actions)
             step_t, global_step = global_step, global_step + n_envs
             keeper.check(global_step, observation=next_obs, reward=rewards)    # not in the pseudocode: the guard
-            keeper.track(rewards, terminated, truncated, global_step)
+            keeper.track(rewards, terminated, truncated, global_step, info)
             done = np.logical_or(terminated, truncated)
 
             # l.8: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s))  (Alg. 1 l.8)

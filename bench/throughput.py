@@ -113,10 +113,10 @@ class EvalClock:
         from runkeeper import runlog
         original = runlog.Run.evaluate
 
-        def timed(self, policy):
+        def timed(self, policy, *a, **kw):
             t0, c0 = time.perf_counter(), time.process_time()
             try:
-                return original(self, policy)
+                return original(self, policy, *a, **kw)
             finally:
                 cls.seconds += time.perf_counter() - t0
                 cls.cpu_seconds += time.process_time() - c0

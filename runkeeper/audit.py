@@ -19,6 +19,15 @@ Training writes ``audit.jsonl`` in the run folder, one JSON object a line:
 The log is bounded: one record of each kind every ``every = ceil(total_steps / max_records)``
 steps (sub-env 0 only), so it never holds more than ``max_records`` of each.  Recording draws no
 random numbers.  ``python run.py --explain RUN_DIR [--step N | --last K]`` prints it readably.
+
+Beside it, ``trace.jsonl`` follows a few whole episodes of sub-env 0 (``TRACE_AT``: the first, and
+the first to start after 50% and after 90% of the budget), every decision of each up to
+``TRACE_STEPS``: the same records with the whole distributions pi and pi' (DQN's greedy branch: Q and
+Q + beta_t HP), the shaped reward of each step, and a PNG frame of the state where the task renders
+(rendered from a copy of the env where the env can be copied, so that the training env is never
+touched).  ``run.py --explain RUN_DIR --html`` draws one traced episode as a page
+(``runkeeper/explain_view.py``).  It costs a decomposition and a frame per traced step, at most
+``len(TRACE_AT) * TRACE_STEPS`` of them in a run, and changes nothing in audit.jsonl.
 """
 from __future__ import annotations
 
@@ -35,15 +44,25 @@ from hp_hr.potential import phi_increments
 from hp_hr.prior import COMPONENTS, HeuristicPrior
 
 AUDIT_FILE = "audit.jsonl"
+TRACE_FILE = "trace.jsonl"
+#: sub-env 0's first episode to start after each of these fractions of the budget is traced
+TRACE_AT = (0.0, 0.5, 0.9)
+#: at most this many decisions of a traced episode are recorded
+TRACE_STEPS = 256
 
 
 class AuditLog:
-    """Bounded, append-only decision and reward log of one run (see module doc)."""
+    """Bounded, append-only decision and reward log of one run (see module doc); with ``trace`` also
+    the trace of a few whole episodes.  ``listener``, when set, receives each audit.jsonl record
+    (``runkeeper.track.Tracker``)."""
+
+    listener = None
 
     def __init__(self, run_dir: Path, total_steps: int, prior: HeuristicPrior | None,
                  action_names: Sequence[str] = (), predicate_names: Sequence[str] = (),
                  alpha: Sequence[float] = (), gamma: float = 0.99, lam: float = 0.0,
-                 max_records: int = 2000, enabled: bool = True, resume: bool = False):
+                 max_records: int = 2000, enabled: bool = True, resume: bool = False,
+                 trace: bool = False, meta: dict | None = None):
         self.enabled = enabled
         self.prior = prior
         self.every = max(1, math.ceil(total_steps / max(1, max_records)))
@@ -61,33 +80,78 @@ class AuditLog:
                          "weights": prior.w.tolist() if prior is not None else None,
                          "action_names": list(action_names), "predicates": list(predicate_names),
                          "alpha": self.alpha.tolist(), "gamma": gamma, "lam": lam, "every": self.every})
+        # the trace: sub-env 0's episodes starting after each TRACE_AT point (the first one at once)
+        self.trace_points = [int(f * total_steps) for f in TRACE_AT] if enabled and trace and prior is not None else []
+        self._traced = 1 if self.trace_points else 0        # traces started
+        self.tracing = bool(self.trace_points)
+        self._trace_t = 0                                    # decisions recorded in the current trace
+        self._trace_step: int | None = None                  # the step of the last traced decision
+        self.tfh = None
+        tpath = Path(run_dir) / TRACE_FILE
+        if self.trace_points and resume and tpath.exists():
+            self.tfh = open(tpath, "a")
+        elif self.trace_points:
+            self.tfh = open(tpath, "w")
+            self._trace({"kind": "header", "components": list(COMPONENTS), "weights": prior.w.tolist(),
+                         "action_names": list(action_names), "predicates": list(predicate_names),
+                         "alpha": self.alpha.tolist(), "gamma": gamma, "lam": lam, "trace_at": list(TRACE_AT),
+                         "trace_steps": TRACE_STEPS, **(meta or {})})
 
     def _write(self, rec: dict) -> None:
         self.fh.write(json.dumps(rec) + "\n")
         self.fh.flush()
+        if self.listener is not None:
+            self.listener(rec)
+
+    def _trace(self, rec: dict) -> None:
+        self.tfh.write(json.dumps(rec) + "\n")
+        self.tfh.flush()
+
+    @property
+    def trace_live(self) -> bool:
+        """A traced episode is running and has room for more decisions."""
+        return self.tracing and self._trace_t < TRACE_STEPS
+
+    def episode_end(self, step: int) -> None:
+        """Sub-env 0's episode ended at ``step``: a running trace is complete, and the next episode is
+        traced when the budget has passed the next ``TRACE_AT`` point."""
+        self.tracing = False
+        if self._traced < len(self.trace_points) and step >= self.trace_points[self._traced]:
+            self.tracing, self._traced, self._trace_t = True, self._traced + 1, 0
+
+    def _trace_extra(self, step: int, frame) -> dict:
+        self._trace_t += 1
+        self._trace_step, self._trace_ep = step, self._traced - 1
+        return {"episode": self._traced - 1, "t": self._trace_t - 1, "frame": frame() if frame is not None else None}
 
     def decision_due(self, step: int) -> bool:
-        return self.enabled and self.prior is not None and step >= self._next_decision
+        return self.enabled and self.prior is not None and (step >= self._next_decision or self.trace_live)
 
     def reward_due(self, step: int) -> bool:
         return self.enabled and self.lam != 0.0 and self.alpha.size > 0 and step >= self._next_reward
 
     def decision(self, step: int, state_id: int, action: int, logits: torch.Tensor, h_hat: torch.Tensor,
-                 beta: float, branch: str = "sample") -> None:
-        """Record one sampled decision of sub-env 0: ``logits [A]`` of pi_theta, ``h_hat [A, 4]``."""
+                 beta: float, branch: str = "sample", frame=None) -> None:
+        """Record one sampled decision of sub-env 0: ``logits [A]`` of pi_theta, ``h_hat [A, 4]``; in
+        audit.jsonl when due, in the trace (with ``frame()``, base64 PNG or None) when one runs."""
         d = self.prior.decompose(logits[None], h_hat[None], beta)
         logp = torch.log_softmax(logits.double(), -1)
         a = int(action)
         contrib = d.contrib[0, a].tolist()
-        self._write({"kind": "decision", "branch": branch, "step": int(step), "state": format(int(state_id), "x"),
-                     "action": a, "beta": float(beta), "p_base": float(logp[a].exp()),
-                     "p_prior": float((logp[a] + d.log_odds[0, a]).exp()),
-                     "log_odds": float(d.log_odds[0, a]), "log_z": float(d.log_z[0]),
-                     "components": dict(zip(COMPONENTS, contrib))})
-        self._next_decision = step + self.every
+        rec = {"kind": "decision", "branch": branch, "step": int(step), "state": format(int(state_id), "x"),
+               "action": a, "beta": float(beta), "p_base": float(logp[a].exp()),
+               "p_prior": float((logp[a] + d.log_odds[0, a]).exp()),
+               "log_odds": float(d.log_odds[0, a]), "log_z": float(d.log_z[0]),
+               "components": dict(zip(COMPONENTS, contrib))}
+        if step >= self._next_decision:
+            self._write(rec)
+            self._next_decision = step + self.every
+        if self.trace_live:
+            self._trace({**rec, "pi": logp.exp().tolist(), "pi_prior": (logp + d.log_odds[0]).exp().tolist(),
+                         **self._trace_extra(step, frame)})
 
     def greedy_decision(self, step: int, state_id: int, action: int, q: np.ndarray, h_hat: np.ndarray,
-                        beta: float) -> None:
+                        beta: float, frame=None) -> None:
         """Record one argmax decision of sub-env 0 (Alg. 1 l.6): ``q [A]``, ``h_hat [A, 4]``; the named
         contributions to the margin of the chosen action over the runner-up (see the module doc)."""
         q = np.asarray(q, dtype=np.float64)
@@ -99,37 +163,66 @@ class AuditLog:
             b = int(others[np.argmax(score[others])])
         else:
             b = a
-        self._write({"kind": "decision", "branch": "greedy", "step": int(step), "state": format(int(state_id), "x"),
-                     "action": a, "beta": float(beta), "runner_up": b, "margin": float(score[a] - score[b]),
-                     "q_margin": float(q[a] - q[b]), "q_choice": int(np.argmax(q)),
-                     "components": dict(zip(COMPONENTS, (contrib[a] - contrib[b]).tolist()))})
-        self._next_decision = step + self.every
+        rec = {"kind": "decision", "branch": "greedy", "step": int(step), "state": format(int(state_id), "x"),
+               "action": a, "beta": float(beta), "runner_up": b, "margin": float(score[a] - score[b]),
+               "q_margin": float(q[a] - q[b]), "q_choice": int(np.argmax(q)),
+               "components": dict(zip(COMPONENTS, (contrib[a] - contrib[b]).tolist()))}
+        if step >= self._next_decision:
+            self._write(rec)
+            self._next_decision = step + self.every
+        if self.trace_live:
+            self._trace({**rec, "q": q.tolist(), "score": score.tolist(), **self._trace_extra(step, frame)})
 
-    def reward(self, step: int, reward: float, shaped: float, psi_s: np.ndarray, psi_next: np.ndarray,
+    def trace_reward_due(self, step: int) -> bool:
+        """The reward of the step whose decision the trace just recorded."""
+        return self.tfh is not None and self._trace_step == step
+
+    def reward(self, step: int, reward: float, shaped: float, psi_s: np.ndarray | None, psi_next: np.ndarray | None,
                terminated: bool, names: Sequence[str]) -> None:
-        """Record one shaped reward of sub-env 0 with its per-predicate increments."""
-        inc = phi_increments(psi_s, psi_next, self.alpha, self.gamma, self.lam, terminated)
-        self._write({"kind": "reward", "step": int(step), "reward": float(reward), "shaped": float(shaped),
-                     "terminated": bool(terminated), "increments": dict(zip(names, inc.tolist()))})
-        self._next_reward = step + self.every
+        """Record one shaped reward of sub-env 0 with its per-predicate increments (in audit.jsonl when
+        due, in the trace when its decision was traced)."""
+        inc = (phi_increments(psi_s, psi_next, self.alpha, self.gamma, self.lam, terminated)
+               if psi_s is not None and self.alpha.size > 0 else np.zeros(0))
+        rec = {"kind": "reward", "step": int(step), "reward": float(reward), "shaped": float(shaped),
+               "terminated": bool(terminated), "increments": dict(zip(names, inc.tolist()))}
+        if self.reward_due(step):
+            self._write(rec)
+            self._next_reward = step + self.every
+        if self.trace_reward_due(step):
+            self._trace({**rec, "episode": self._trace_ep})
+            self._trace_step = None
 
     def state_dict(self) -> dict:
-        """What a checkpoint needs to continue the log: the sampling schedule and the file length."""
+        """What a checkpoint needs to continue the log: the sampling schedule, the trace's progress and
+        the files' lengths."""
         return {"next_decision": self._next_decision, "next_reward": self._next_reward,
-                "bytes": self.fh.tell() if self.fh is not None else 0}
+                "bytes": self.fh.tell() if self.fh is not None else 0,
+                "trace": {"traced": self._traced, "tracing": self.tracing, "t": self._trace_t,
+                          "bytes": self.tfh.tell() if self.tfh is not None else 0}}
+
+    @staticmethod
+    def _cut(fh, size: int):
+        path = Path(fh.name)
+        fh.close()
+        os.truncate(path, min(size, path.stat().st_size))
+        return open(path, "a")
 
     def load_state_dict(self, state: dict) -> None:
         """Continue after a checkpoint: records written after it are cut off, so none is duplicated."""
         self._next_decision, self._next_reward = state["next_decision"], state["next_reward"]
         if self.fh is not None and state["bytes"] > 0:
-            path = Path(self.fh.name)
-            self.fh.close()
-            os.truncate(path, min(state["bytes"], path.stat().st_size))
-            self.fh = open(path, "a")
+            self.fh = self._cut(self.fh, state["bytes"])
+        trace = state.get("trace")
+        if trace is not None and self.tfh is not None:
+            self._traced, self.tracing, self._trace_t = trace["traced"], trace["tracing"], trace["t"]
+            if trace["bytes"] > 0:
+                self.tfh = self._cut(self.tfh, trace["bytes"])
 
     def close(self) -> None:
         if self.fh is not None:
             self.fh.close()
+        if self.tfh is not None:
+            self.tfh.close()
 
 
 class Audit:
@@ -146,15 +239,19 @@ class Audit:
         from hp_hr.potential import PredicateWrapper
         from runkeeper.envs import action_names
         self.hook = hook
+        self.envs = envs
         self.names = tuple(task.predicate_names)
+        self._frames = True                  # False once sub-env 0 turned out not to render
         first = envs.envs[0]
         alpha = np.asarray(first.alpha if isinstance(first, PredicateWrapper) else (), dtype=np.float64)
         discrete = hasattr(first.action_space, "n")
         actions = ([f"candidate {k} of {candidates}" for k in range(candidates)] if candidates
                    else action_names(first) if discrete else [])
         on = args.audit and (hook is not None or (args.lam != 0 and alpha.size > 0))
+        meta = {"task": task.name, "algo": args.algo, "seed": args.seed, "total_steps": args.total_steps}
         self.log = AuditLog(run_dir, args.total_steps, hook.prior if hook is not None else None, actions, self.names,
-                            alpha, args.gamma, args.lam, max_records=args.audit_records, enabled=on, resume=resume)
+                            alpha, args.gamma, args.lam, max_records=args.audit_records, enabled=on, resume=resume,
+                            trace=True, meta=meta)
 
     def decision_due(self, step: int) -> bool:
         return self.log.decision_due(step)
@@ -162,8 +259,40 @@ class Audit:
     def reward_due(self, step: int) -> bool:
         return self.log.reward_due(step)
 
+    def episode_end(self, step: int) -> None:
+        """Sub-env 0's episode ended (``Keeper.track``): the trace's episode boundary."""
+        if self.log.trace_points:
+            self.log.episode_end(step)
+
     def _state(self, obs) -> int:
         return int(self.hook.memory.codes(np.asarray(obs)[:1])[0])
+
+    def _frame(self) -> str | None:
+        """Sub-env 0's current state as a base64 PNG, or None where the task does not render.  An env
+        that can be copied is rendered from a copy, so that the training env gains no renderer (a
+        pygame surface would stop it from pickling into a checkpoint); ALE, Box2D and procgen, which are
+        never pickled, are rendered in place."""
+        import base64
+        import copy
+
+        from runkeeper.checkpoint import NOT_RESTORABLE
+        from runkeeper.track import enable_rgb_render, png_bytes
+        if not self._frames:
+            return None
+        base = self.envs.envs[0].unwrapped
+        try:
+            if not type(base).__module__.startswith(NOT_RESTORABLE):
+                try:
+                    base = copy.deepcopy(base)
+                except Exception:  # noqa: BLE001 -- an env that cannot be copied is rendered in place
+                    pass
+            frame = base.render() if enable_rgb_render(base) else None
+        except Exception:  # noqa: BLE001 -- a renderer that fails must not stop training
+            frame = None
+        if not isinstance(frame, np.ndarray) or frame.ndim not in (2, 3):
+            self._frames = False
+            return None
+        return base64.b64encode(png_bytes(frame)).decode("ascii")
 
     def decision(self, step: int, obs, action, logits, h_hat, beta: float, branch: str = "sample") -> None:
         """A sampled decision of sub-env 0: ``action [B]``, pi_theta's ``logits [B, A]`` (None: uniform
@@ -172,22 +301,23 @@ class Audit:
             h = torch.as_tensor(np.asarray(h_hat[0].cpu() if isinstance(h_hat, torch.Tensor) else h_hat[0]))
             base = torch.zeros(h.shape[0]) if logits is None else torch.as_tensor(
                 logits[0].cpu() if isinstance(logits, torch.Tensor) else logits[0])
-            self.log.decision(step, self._state(obs), int(action[0]), base, h, beta, branch=branch)
+            self.log.decision(step, self._state(obs), int(action[0]), base, h, beta, branch=branch, frame=self._frame)
 
     def greedy(self, step: int, obs, action, q: np.ndarray, h_hat: np.ndarray, beta: float) -> None:
         """An argmax decision of sub-env 0 (DQN's Alg. 1 l.6), explained by its margin."""
         if self.log.decision_due(step):
-            self.log.greedy_decision(step, self._state(obs), int(action[0]), q[0], h_hat[0], beta)
+            self.log.greedy_decision(step, self._state(obs), int(action[0]), q[0], h_hat[0], beta, frame=self._frame)
 
     def reward(self, step: int, reward, shaped, psi_s, info: dict, terminated, truncated) -> None:
         """Sub-env 0's shaped reward with its per-predicate increments; ``psi_s`` are the predicates of
         the states the step started from, ``info`` the step's (the real s' where an episode ended)."""
-        if self.log.reward_due(step):
+        if self.log.reward_due(step) or self.log.trace_reward_due(step):
             from hp_hr.potential import final_info_field
             done = np.logical_or(terminated, truncated)
-            psi_next = final_info_field(info, "psi", done)[0]
-            self.log.reward(step, float(reward[0]), float(shaped[0]), np.asarray(psi_s[0]), psi_next,
-                            bool(terminated[0]), self.names)
+            has_psi = psi_s is not None and "psi" in info
+            psi_next = final_info_field(info, "psi", done)[0] if has_psi else None
+            self.log.reward(step, float(reward[0]), float(shaped[0]), np.asarray(psi_s[0]) if has_psi else None,
+                            psi_next, bool(terminated[0]), self.names)
 
     def state_dict(self) -> dict:
         return self.log.state_dict()

@@ -61,6 +61,8 @@ class CommonArgs:
     fresh: bool = arg(False, "ignore any checkpoint in the run folder and start over")
     audit: bool = arg(True, "record the bounded audit trail audit.jsonl (Sec. III-D); --no-audit turns it off")
     audit_records: int = arg(2000, "at most this many decision (and reward) records in audit.jsonl")
+    track: str = arg("", "also log to TensorBoard event files in the run folder (tensorboard), or to Weights & Biases synced from them (wandb: pip install wandb)")
+    capture_video: bool = arg(False, "record the first episode of each evaluation as mp4 in the run folder's videos/ (tasks that render; needs moviepy)")
 
     # filled in by ``resolve``
     weights_v: tuple = arg((), "resolved prior weights", cli=False)

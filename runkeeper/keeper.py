@@ -6,7 +6,7 @@ An algorithm file creates it once, after its networks, and calls it in a few mar
                     metrics=METRICS, rngs={"replay": rng_replay}, hook=hook)
     if keeper.resuming:  state = keeper.resume()          # the loop's saved variables
     ...
-    keeper.track(reward, terminated, truncated, step)      # training-episode statistics
+    keeper.track(reward, terminated, truncated, step, info)  # training-episode statistics
     keeper.check(step, loss=loss, gradient_norm=g)         # the non-finite guard
     keeper.maybe_evaluate(step, policy, beta_t)            # evaluation (and early stopping)
     keeper.maybe_save(step, obs=obs, ...)                  # checkpoint when due or on SIGTERM/SIGINT
@@ -44,9 +44,10 @@ from runkeeper.checkpoint import (NonFiniteError, SignalFlag, check_finite, chec
 from runkeeper.cli import UsageError
 from runkeeper.runlog import Run
 
-CHECKPOINT_FORMAT = 2
+CHECKPOINT_FORMAT = 3          # 3: episode statistics in the envs (RecordEpisodeStatistics), evals.csv 8 columns
 #: arguments a continuation may change: they alter nothing that is computed
-RESUME_FREE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "out", "audit", "audit_records")
+RESUME_FREE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "out", "audit", "audit_records",
+               "track", "capture_video")
 LOG_BYTES = 64 * 2 ** 20
 
 
@@ -65,6 +66,9 @@ class Keeper:
     def __init__(self, args, task, envs, parts: dict[str, Any], metrics=(), rngs: dict | None = None,
                  hook=None, candidates: int = 0):
         self.args, self.task, self.envs = args, task, envs
+        from runkeeper.track import check_capture, tracker_for
+        backends = tracker_for(args)                      # --track: refused now if unknown or not installed
+        check_capture(args, task)                         # --capture-video: the task must render, moviepy installed
         self.parts = {k: v for k, v in parts.items() if v is not None}
         self.rngs = dict(rngs or {})
         # fail now, not hours later: --out must be writable and hold two checkpoints and the logs
@@ -75,6 +79,10 @@ class Keeper:
             raise UsageError(str(exc)) from None
         self.run = Run(args, task, metrics=metrics)
         self.audit = Audit(args, self.run.dir, task, envs, hook, resume=self.run.resuming, candidates=candidates)
+        if backends:
+            from runkeeper.track import Tracker
+            self.run.tracker = Tracker(self.run.dir, args, task, backends, resume=self.run.resuming)
+            self.audit.log.listener = self.run.tracker.audit_record   # hp/<sub-score>, hr/<predicate> means
         self.every = int(args.checkpoint_every)
         self.next_save = self.every if self.every > 0 else math.inf
         self.saved_step: int | None = None
@@ -93,8 +101,11 @@ class Keeper:
     def dir(self):
         return self.run.dir
 
-    def track(self, rewards, terminated, truncated, step: int) -> None:
-        self.run.track(rewards, terminated, truncated, step)
+    def track(self, rewards, terminated, truncated, step: int, info: dict | None = None) -> None:
+        """Training-episode statistics (train.csv) from the step's ``info``; tells the audit trail
+        when sub-env 0's episode ended (its traced episodes, runkeeper/audit.py)."""
+        if self.run.track(rewards, terminated, truncated, step, info):
+            self.audit.episode_end(step)
 
     def log(self, step: int, **metrics) -> None:
         self.run.log(step, **metrics)
@@ -178,16 +189,20 @@ class Keeper:
             g.bit_generator.state = ckpt["rngs"][k]
         loop, step = dict(ckpt["loop"]), ckpt["step"]
         run_state = ckpt["run"]
-        if not set_env_state(self.envs, ckpt["envs"]):
+        restarted = not set_env_state(self.envs, ckpt["envs"])
+        if restarted:
             print(f"note: the envs of {self.task.name} cannot be saved; resuming at step {step} with freshly "
                   "reset episodes (the continuation is not bit-identical)", file=sys.stderr)
             self.envs.action_space.seed(self.args.seed + step)
             loop["obs"], loop["info"] = self.envs.reset(seed=self.args.seed + step)
             loop["phi_s"] = vector_phi(loop["info"], self.envs.num_envs)
-            run_state = {**run_state, "ep_ret": None, "ep_len": None}      # the cut episodes are not logged
-        self.run.load_state_dict(run_state, step)
+        self.run.load_state_dict(run_state, step)       # (the cut episodes above are not logged)
         self.next_save, self.saved_step = ckpt["next_save"], step
         self.audit.load_state_dict(ckpt["audit"])
+        if restarted:
+            self.audit.episode_end(step)                  # a traced episode is cut here
+        if self.run.tracker is not None:
+            self.run.tracker.purge_step = step            # TensorBoard drops the events written after it
         set_rng_state(ckpt["rng"])                        # last: nothing above may draw after it
         return {**loop, "step": step}
 
@@ -214,3 +229,6 @@ class Keeper:
     def close(self) -> None:
         self.flag.restore()
         self.audit.close()
+        if self.run.tracker is not None:
+            self.run.tracker.close()
+

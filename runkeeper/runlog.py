@@ -3,9 +3,14 @@ is not learning logic (docs/design.md §1).  The folder layout is a contract the
 
     <out>/<task>/<algo>[+<tag>]/seed<k>/
         config.json    every argument, package versions, git commit, machine
-        evals.csv      step,return_mean,return_std,episodes,beta,wall_s      (one row per evaluation)
+        evals.csv      step,return_mean,return_std,episodes,beta,wall_s,eval_steps,eval_s  (one row per evaluation)
         train.csv      step,episode_return,episode_length,sps,<algorithm metrics>
         summary.json   written atomically at the end: its presence means the run finished
+        videos/        with --capture-video: the first episode of each evaluation, as mp4
+        events.out.tfevents.*   with --track tensorboard (runkeeper/track.py)
+
+The training episodes' returns and lengths come from gymnasium's ``RecordEpisodeStatistics``, which
+``Task.make_env`` puts under the reward clip: on Atari they are native scores.
 
 Evaluation (Sec. V-C): deterministic actions, native rewards, no prior, on envs of their own with
 their own seeds (``seed + 10_000 + k`` for episode k, the same episodes at every evaluation).
@@ -34,7 +39,9 @@ import numpy as np
 
 from runkeeper.files import atomic_write, write_json_atomic
 
-EVAL_FIELDS = ("step", "return_mean", "return_std", "episodes", "beta", "wall_s")
+#: eval_steps: the env steps the evaluation simulated (every sub-env steps until the longest episode
+#: ends); eval_s: its seconds (a time column, like wall_s)
+EVAL_FIELDS = ("step", "return_mean", "return_std", "episodes", "beta", "wall_s", "eval_steps", "eval_s")
 TRAIN_FIELDS = ("step", "episode_return", "episode_length", "sps")
 EVAL_SEED_OFFSET = 10_000
 
@@ -131,7 +138,11 @@ class Run:
     ``reset``, ``track(rewards, terminated, truncated, step)`` after every vector step,
     ``maybe_evaluate(step, policy, beta)`` whenever convenient, ``log(step, **metrics)`` for its
     losses, and ``finish(step)`` at the end.  ``should_stop`` turns True when early stopping fires.
+    ``tracker`` (set by the Keeper under ``--track``) receives every row written.
     """
+
+    tracker = None          # runkeeper.track.Tracker, or None
+    _eval_postfix: dict = {}  # the progress bar's note on the last evaluation (replaced, never mutated)
 
     def __init__(self, args: Any, task, metrics: Sequence[str] = ()):
         self.args = args
@@ -179,8 +190,6 @@ class Run:
         self.should_stop = False
         self.early_stopped = False
         self._eval_envs = None
-        self._ep_ret: np.ndarray | None = None
-        self._ep_len: np.ndarray | None = None
         self.t0 = None
         self._elapsed_before = 0.0      # wall-clock of earlier segments of a resumed run
         self._last_step, self._last_time = 0, None
@@ -203,8 +212,7 @@ class Run:
     def state_dict(self) -> dict:
         """What a checkpoint needs to continue the logs exactly where they stopped."""
         return {"next_eval": self.next_eval, "eval_history": list(self.eval_history),
-                "stopper": None if self.stopper is None else vars(self.stopper).copy(),
-                "ep_ret": self._ep_ret, "ep_len": self._ep_len, "elapsed": self.elapsed(),
+                "stopper": None if self.stopper is None else vars(self.stopper).copy(), "elapsed": self.elapsed(),
                 "should_stop": self.should_stop, "early_stopped": self.early_stopped}
 
     def load_state_dict(self, state: dict, step: int) -> None:
@@ -213,7 +221,6 @@ class Run:
         self.eval_history = [tuple(x) for x in state["eval_history"]]
         if self.stopper is not None and state["stopper"] is not None:
             vars(self.stopper).update(state["stopper"])
-        self._ep_ret, self._ep_len = state["ep_ret"], state["ep_len"]
         self.should_stop = state.get("should_stop", False)          # early stopping fired at the checkpoint
         self.early_stopped = state.get("early_stopped", False)
         self._elapsed_before = state["elapsed"]
@@ -223,26 +230,32 @@ class Run:
         if self.bar is not None:
             self.bar.update(step - self.bar.n)
 
-    def track(self, rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, step: int) -> None:
-        """Accumulate the training reward per sub-env (before shaping; clipped on Atari) and log
-        every finished episode to train.csv."""
-        rewards = np.asarray(rewards, dtype=np.float64)
-        if self._ep_ret is None:
-            self._ep_ret = np.zeros_like(rewards)
-            self._ep_len = np.zeros(rewards.shape, dtype=np.int64)
-        self._ep_ret += rewards
-        self._ep_len += 1
+    def track(self, rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, step: int,
+              info: dict | None = None) -> bool:
+        """Log every training episode that ended at this vector step to train.csv, with the return
+        and length gymnasium's ``RecordEpisodeStatistics`` put in its final info (the env reward
+        before shaping, native on Atari; an env made without it is not logged).  Returns whether
+        sub-env 0's episode ended (the audit trail's episode boundary)."""
         done = np.logical_or(terminated, truncated)
-        for i in np.nonzero(done)[0]:
-            self.train.row(step=step, episode_return=self._ep_ret[i], episode_length=self._ep_len[i],
-                           sps=round(self.sps, 1))
-            self._ep_ret[i] = 0.0
-            self._ep_len[i] = 0
+        ended0 = False
+        if done.any():
+            final = (info or {}).get("final_info", {})
+            stats, has = final.get("episode"), final.get("_episode")
+            for i in np.nonzero(done)[0]:
+                if stats is not None and has[i]:
+                    ret, length = float(stats["r"][i]), int(stats["l"][i])
+                    self.train.row(step=step, episode_return=ret, episode_length=length, sps=round(self.sps, 1))
+                    if self.tracker is not None:
+                        self.tracker.episode(step, ret, length)
+            ended0 = bool(done[0])
         self._progress(step)
+        return ended0
 
     def log(self, step: int, **metrics: float) -> None:
         """One row of algorithm metrics (losses, KL, ...) in train.csv."""
         self.train.row(step=step, sps=round(self.sps, 1), **metrics)
+        if self.tracker is not None:
+            self.tracker.metrics(step, self.sps, metrics)
 
     def _progress(self, step: int, force: bool = False) -> None:
         now = time.perf_counter()
@@ -250,8 +263,7 @@ class Run:
             self.sps = (step - self._last_step) / max(now - self._last_time, 1e-9)
             if self.bar is not None:
                 self.bar.update(step - self.bar.n)
-                last = self.eval_history[-1][1] if self.eval_history else float("nan")
-                self.bar.set_postfix(sps=f"{self.sps:.0f}", eval=f"{last:.2f}", refresh=False)
+                self.bar.set_postfix(sps=f"{self.sps:.0f}", **self._eval_postfix, refresh=False)
             self._last_step, self._last_time = step, now
 
     # ---- evaluation ------------------------------------------------------------------------
@@ -265,35 +277,52 @@ class Run:
             return False
         while self.next_eval <= step:
             self.next_eval += self.eval_every
-        returns = self.evaluate(policy)
+        t0 = time.perf_counter()
+        returns, eval_steps = self.evaluate(policy, step)
+        eval_s = time.perf_counter() - t0
         mean, std = float(np.mean(returns)), float(np.std(returns))
         self.evals.row(step=step, return_mean=mean, return_std=std, episodes=len(returns),
-                       beta=beta, wall_s=round(self.elapsed(), 3))
+                       beta=beta, wall_s=round(self.elapsed(), 3), eval_steps=eval_steps, eval_s=round(eval_s, 3))
         self.eval_history.append((step, mean))
+        if self.tracker is not None:
+            self.tracker.evaluation(step, mean, std, eval_steps, eval_s)
+        # what the last evaluation scored and cost, shown until the next one
+        self._eval_postfix = {"eval": f"{mean:.2f}", "beta": f"{beta:.3f}", "eval_steps": eval_steps,
+                              "eval_s": f"{eval_s:.1f}"}
         if self.bar is not None:
-            self.bar.set_postfix(sps=f"{self.sps:.0f}", eval=f"{mean:.2f}", beta=f"{beta:.3f}", refresh=False)
+            self.bar.set_postfix(sps=f"{self.sps:.0f}", **self._eval_postfix, refresh=False)
         if (self.stopper is not None and self.stopper.update(step, mean) and step < self.total
                 and step >= self.args.early_stop_after * self.total):
             self.should_stop = self.early_stopped = True
         return True
 
-    def evaluate(self, policy: Callable[[np.ndarray], np.ndarray]) -> list[float]:
-        """``eval_episodes`` episodes, one per env of a vector env, each from its own seed."""
+    def evaluate(self, policy: Callable[[np.ndarray], np.ndarray], step: int = 0) -> tuple[list[float], int]:
+        """``eval_episodes`` episodes, one per env of a vector env, each from its own seed; returns
+        their returns and the env steps simulated.  With ``--capture-video`` the first episode is
+        recorded (runkeeper/track.py: ``video_env``)."""
         import gymnasium as gym
         n = int(self.args.eval_episodes)
+        video = getattr(self.args, "capture_video", False)
         if self._eval_envs is None:
             fns = [lambda: self.task.make_env(train=False, with_predicates=False) for _ in range(n)]
+            if video:
+                from runkeeper.track import video_env
+                fns[0] = lambda: video_env(self.task.make_env(train=False, with_predicates=False), self.dir / "videos")
             self._eval_envs = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         envs = self._eval_envs
+        if video:
+            envs.envs[0].arm(f"eval-step{step}")     # record the episode that the reset below starts
         obs, _ = envs.reset(seed=self.args.seed + EVAL_SEED_OFFSET)
         returns = np.zeros(n)
         running = np.ones(n, dtype=bool)
+        calls = 0
         while running.any():
             action = policy(obs)
             obs, reward, terminated, truncated, _ = envs.step(action)
+            calls += 1
             returns += np.where(running, reward, 0.0)
             running &= ~np.logical_or(terminated, truncated)
-        return returns.tolist()
+        return returns.tolist(), calls * n
 
     def final_evaluate(self, step: int, policy: Callable[[np.ndarray], np.ndarray], beta: float = 0.0) -> None:
         """Evaluate the final policy unless an evaluation at this very step exists already."""
@@ -314,6 +343,8 @@ class Run:
         self.train.close()
         if self._eval_envs is not None:
             self._eval_envs.close()
+        if self.tracker is not None:
+            self.tracker.close()
         if self.bar is not None:
             self.bar.close()
         write_json_atomic(self.dir / "summary.json", summary)

@@ -156,6 +156,10 @@ def train_cli(tmp_path, algo, env, *extra, seed=0):
     return run_dir(tmp_path, env, algo, seed)
 
 
+#: the columns that hold seconds or rates, which no two runs repeat (tests/golden/record.py drops the same)
+TIME_COLUMNS = ("wall_s", "sps", "eval_s")
+
+
 def read_csv(path, drop=()):
     """The rows of a run's CSV as dicts, without the columns in ``drop`` (e.g. the time columns)."""
     import csv
@@ -168,13 +172,13 @@ def metric(rows, key):
     return [float(r[key]) for r in rows if r.get(key, "") != ""]
 
 
-def short_evaluate(self, policy):
+def short_evaluate(self, policy, step=0):
     """Smoke tests only (patched over ``Run.evaluate``): one evaluation episode cut at 20 steps
-    (Atari episodes run for minutes)."""
+    (Atari episodes run for minutes); returns ([its return], the env steps taken)."""
     env = self.task.make_env(train=False, with_predicates=False)
     obs, _ = env.reset(seed=0)
-    total = 0.0
-    for _ in range(20):
+    total, n = 0.0, 0
+    for n in range(1, 21):
         action = policy(obs[None])[0]
         assert env.action_space.contains(action)
         obs, r, term, trunc, _ = env.step(action)
@@ -182,4 +186,4 @@ def short_evaluate(self, policy):
         if term or trunc:
             break
     env.close()
-    return [total]
+    return [total], n

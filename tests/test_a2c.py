@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from algorithms import a2c
-from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
-                      metric, p_last, read_csv, short_evaluate, spy_on, train_cli)
+from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, TIME_COLUMNS, binomial_ok, corridor_args,
+                      corridor_shaped_reward, metric, p_last, read_csv, short_evaluate, spy_on, train_cli)
 from hp_hr.schedules import beta_schedule
 from predicates.registry import all_tasks, get_task
 
@@ -26,7 +26,7 @@ def test_paper_hyperparameters_are_the_defaults():
 def test_h_a2c_with_hooks_off_reproduces_a2c(tmp_path):
     base = train_cli(tmp_path, "a2c", "CartPole-v1", *RUN)
     h = train_cli(tmp_path, "h-a2c", "CartPole-v1", *RUN, "--beta0", "0", "--lam", "0")
-    assert read_csv(base / "evals.csv", ("wall_s",)) == read_csv(h / "evals.csv", ("wall_s",))
+    assert read_csv(base / "evals.csv", TIME_COLUMNS) == read_csv(h / "evals.csv", TIME_COLUMNS)
     assert read_csv(base / "train.csv", ("sps",)) == read_csv(h / "train.csv", ("sps",))
 
 

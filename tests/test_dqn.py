@@ -13,8 +13,8 @@ from scipy import stats
 
 import run as run_py
 from algorithms import dqn
-from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
-                      p_last, read_csv)
+from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, TIME_COLUMNS, binomial_ok, corridor_args,
+                      corridor_shaped_reward, p_last, read_csv)
 from hp_hr.schedules import beta_schedule
 from runkeeper.cli import resolve
 from predicates import registry
@@ -112,7 +112,7 @@ def _run(tmp_path, name, algo, **kw):
     args, task = make_args(algo, "CartPole-v1", tmp_path / name, **{**SMALL, **kw})
     box = {}
     summary = dqn.train(args, task, inspect=box)
-    return read_csv(Path(summary["run_dir"]) / "evals.csv", drop=("wall_s",)), box["q_net"].state_dict()
+    return read_csv(Path(summary["run_dir"]) / "evals.csv", drop=TIME_COLUMNS), box["q_net"].state_dict()
 
 
 def _same_params(a, b) -> bool:

@@ -18,6 +18,7 @@ import torch
 
 import run as run_py
 from algorithms import dqn
+from conftest import TIME_COLUMNS
 from runkeeper import checkpoint as ckpt_mod
 from runkeeper import keeper as keeper_mod
 from runkeeper.audit import AUDIT_FILE, check_record, read_audit
@@ -82,9 +83,9 @@ def test_sigkill_then_resume_equals_the_uninterrupted_run(tmp_path):
     assert res.returncode == 0, res.stderr
     a, b = folder(ref, "h-dqn"), folder(killed, "h-dqn")
     assert json.loads((b / "summary.json").read_text())["status"] == "finished"
-    ev = rows(b / "evals.csv", drop=("wall_s",))
+    ev = rows(b / "evals.csv", drop=TIME_COLUMNS)
     assert [int(r["step"]) for r in ev] == [0, 200, 400, 600]      # no duplicated, no missing row
-    assert ev == rows(a / "evals.csv", drop=("wall_s",))
+    assert ev == rows(a / "evals.csv", drop=TIME_COLUMNS)
     assert rows(b / "train.csv", drop=("sps",)) == rows(a / "train.csv", drop=("sps",))
     assert (b / AUDIT_FILE).read_text() == (a / AUDIT_FILE).read_text()
 
@@ -119,9 +120,9 @@ def test_sigterm_saves_and_exits_then_the_run_resumes_exactly(tmp_path, monkeypa
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL      # the handler was given back
 
     assert run_py.main(argv + ["--out", str(out), "--resume"]) == 0
-    ev = rows(run_dir / "evals.csv", drop=("wall_s",))
+    ev = rows(run_dir / "evals.csv", drop=TIME_COLUMNS)
     assert [int(r["step"]) for r in ev] == [0, 250, 500, 750, 1000]
-    assert ev == rows(folder(tmp_path / "ref", "dqn") / "evals.csv", drop=("wall_s",))
+    assert ev == rows(folder(tmp_path / "ref", "dqn") / "evals.csv", drop=TIME_COLUMNS)
     ref_train = rows(folder(tmp_path / "ref", "dqn") / "train.csv", drop=("sps",))
     assert rows(run_dir / "train.csv", drop=("sps",)) == ref_train
     assert json.loads((run_dir / "summary.json").read_text())["budget_used"] == 1000
@@ -316,7 +317,7 @@ def test_audit_changes_nothing(tmp_path):
         args, task = make_args(argv)
         box = {}
         summary = dqn.train(args, task, inspect=box)
-        evals.append(rows(Path(summary["run_dir"]) / "evals.csv", drop=("wall_s",)))
+        evals.append(rows(Path(summary["run_dir"]) / "evals.csv", drop=TIME_COLUMNS))
         params.append(box["q_net"].state_dict())
         assert (Path(summary["run_dir"]) / AUDIT_FILE).exists() == (flag == "--audit")
     assert evals[0] == evals[1] and all(torch.equal(params[0][k], params[1][k]) for k in params[0])

@@ -25,7 +25,7 @@ def write_run(out, task, algo, seed, steps, returns, tag="", domain="classic", b
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(EVAL_FIELDS)
         for s, r in zip(steps, returns):
-            w.writerow([int(s), float(r), 0.0, 5, 0.0, 0.1])
+            w.writerow([int(s), float(r), 0.0, 5, 0.0, 0.1, 100, 0.01])
     (d / "train.csv").write_text("step,episode_return,episode_length,sps\n")
     if finished:
         summary = {"status": "finished", "reason": "", "final_score": float(np.mean(returns[-5:])), "budget": budget,

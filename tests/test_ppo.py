@@ -8,8 +8,8 @@ import torch
 
 import run as entry
 from algorithms import ppo
-from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward,
-                      metric, p_last, read_csv, short_evaluate, spy_on, train_cli)
+from conftest import (CORRIDOR_LENGTH, N_ACTIONS, TAKEN, TIME_COLUMNS, binomial_ok, corridor_args,
+                      corridor_shaped_reward, metric, p_last, read_csv, short_evaluate, spy_on, train_cli)
 from hp_hr.schedules import beta_schedule
 from hp_hr.subscores import soft_advantage
 from predicates.registry import all_tasks, get_task
@@ -145,7 +145,7 @@ RUN = [*TINY, "--total-steps", "256", "--eval-every", "64", "--eval-episodes", "
 def test_h_ppo_with_hooks_off_reproduces_ppo(tmp_path):
     base = train_cli(tmp_path, "ppo", "CartPole-v1", *RUN)
     h = train_cli(tmp_path, "h-ppo", "CartPole-v1", *RUN, "--beta0", "0", "--lam", "0")
-    assert read_csv(base / "evals.csv", ("wall_s",)) == read_csv(h / "evals.csv", ("wall_s",))
+    assert read_csv(base / "evals.csv", TIME_COLUMNS) == read_csv(h / "evals.csv", TIME_COLUMNS)
     assert read_csv(base / "train.csv", ("sps",)) == read_csv(h / "train.csv", ("sps",))
 
 

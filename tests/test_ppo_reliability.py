@@ -24,8 +24,9 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import TIME_COLUMNS
 import run as entry
-from runkeeper.audit import AUDIT_FILE, check_record, read_audit
+from runkeeper.audit import AUDIT_FILE, TRACE_FILE, check_record, read_audit
 from runkeeper.checkpoint import load_checkpoint
 from runkeeper.runlog import run_dir
 
@@ -53,7 +54,7 @@ def read_csv(path, drop):
 
 def same_run(a: Path, b: Path) -> None:
     """Equal evals.csv (but wall_s) and train.csv (but sps), and no step repeated in evals.csv."""
-    ev_a, ev_b = read_csv(a / "evals.csv", ("wall_s",)), read_csv(b / "evals.csv", ("wall_s",))
+    ev_a, ev_b = read_csv(a / "evals.csv", TIME_COLUMNS), read_csv(b / "evals.csv", TIME_COLUMNS)
     steps = [int(r["step"]) for r in ev_b]
     assert steps == sorted(set(steps)), steps
     assert ev_a == ev_b
@@ -121,8 +122,11 @@ def test_sigterm_checkpoints_and_exits_then_resume_is_exact_with_prior_and_audit
     assert entry.main(argv(algo, out)) == 0
     ref_folder = run_dir(ref, "CartPole-v1", algo, 0)
     same_run(ref_folder, folder)
-    # the audit trail continues with no repeated and no lost record: it equals the uninterrupted one
+    # the audit trail continues with no repeated and no lost record: it equals the uninterrupted one,
+    # and so does the trace of whole episodes with its frames (rendered from copies of the envs, which
+    # therefore still pickle into the checkpoint)
     assert (folder / AUDIT_FILE).read_text() == (ref_folder / AUDIT_FILE).read_text()
+    assert (folder / TRACE_FILE).read_text() == (ref_folder / TRACE_FILE).read_text()
 
 
 def nan_after(k):
@@ -213,7 +217,7 @@ def test_the_audit_changes_nothing_in_the_run(tmp_path):
         assert entry.main(["--algo", "h-ppo", *AUDIT_RUN, "--out", str(tmp_path / flag), flag]) == 0
     on, off = (run_dir(tmp_path / f, "CartPole-v1", "h-ppo", 0) for f in ("--audit", "--no-audit"))
     assert (on / AUDIT_FILE).exists() and not (off / AUDIT_FILE).exists()
-    assert read_csv(on / "evals.csv", ("wall_s",)) == read_csv(off / "evals.csv", ("wall_s",))
+    assert read_csv(on / "evals.csv", TIME_COLUMNS) == read_csv(off / "evals.csv", TIME_COLUMNS)
     assert read_csv(on / "train.csv", ("sps",)) == read_csv(off / "train.csv", ("sps",))
 
 

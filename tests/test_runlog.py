@@ -7,8 +7,17 @@ import pytest
 
 from runkeeper.cli import CommonArgs, resolve
 from runkeeper.files import write_json_atomic
-from runkeeper.runlog import EVAL_FIELDS, EarlyStopper, Run
+from runkeeper.runlog import EVAL_FIELDS, EVAL_SEED_OFFSET, EarlyStopper, Run
 from predicates.registry import get_task
+
+
+def _final_info(done, ret, length):
+    """A vector step's info as gymnasium's SAME_STEP autoreset writes it, with the statistics of
+    ``RecordEpisodeStatistics`` for the sub-envs that ended."""
+    done = np.asarray(done, dtype=bool)
+    episode = {"r": np.where(done, ret, 0.0), "l": np.where(done, length, 0), "t": np.zeros(len(done)),
+               "_r": done, "_l": done, "_t": done}
+    return {"final_info": {"episode": episode, "_episode": done}, "_final_info": done}
 
 
 def _run(tmp_path, **kw):
@@ -19,13 +28,14 @@ def _run(tmp_path, **kw):
 
 
 def test_folder_files_and_columns(tmp_path):
-    run, _ = _run(tmp_path)
+    run, task = _run(tmp_path)
     assert run.dir == tmp_path / "CartPole-v1" / "dqn" / "seed0"
     assert not (run.dir / "summary.json").exists()
     run.start()
     policy = lambda obs: np.zeros(len(obs), dtype=np.int64)   # noqa: E731  (always push left)
     for step in range(0, 101, 10):
-        run.track(np.ones(2), np.array([step % 30 == 0, False]), np.array([False, step == 50]), step)
+        done = np.array([step % 30 == 0, step == 50])
+        run.track(np.ones(2), done & [True, False], done & [False, True], step, _final_info(done, 7.5, 9))
         run.maybe_evaluate(step, policy, beta=0.1)
         run.log(step, loss=0.5)
     summary = run.finish(100)
@@ -35,9 +45,25 @@ def test_folder_files_and_columns(tmp_path):
     assert tuple(rows[0]) == EVAL_FIELDS and len(rows) == 11
     returns = [float(r["return_mean"]) for r in rows]
     assert len(set(returns)) == 1 and 5 <= returns[0] <= 15   # the same deterministic episodes each time
+    assert tuple(rows[0])[-2:] == ("eval_steps", "eval_s")
+    # both sub-envs step until the longer of the two episodes (CartPole pushed left) ends
+    lengths = []
+    for k in range(2):
+        env = task.make_env(train=False, with_predicates=False)
+        env.reset(seed=EVAL_SEED_OFFSET + k)
+        n, done = 0, False
+        while not done:
+            _, _, term, trunc, _ = env.step(0)
+            n, done = n + 1, term or trunc
+        lengths.append(n)
+    assert {int(r["eval_steps"]) for r in rows} == {2 * max(lengths)}
+    assert all(float(r["eval_s"]) >= 0 for r in rows)
     train = list(csv.DictReader(open(run.dir / "train.csv")))
     assert {"step", "episode_return", "episode_length", "sps", "loss"} <= set(train[0])
-    assert any(r["episode_return"] for r in train)
+    episodes = [(r["step"], r["episode_return"], r["episode_length"]) for r in train if r["episode_return"]]
+    # the statistics RecordEpisodeStatistics reported, one row per sub-env that ended
+    assert episodes == [("0", "7.5", "9"), ("30", "7.5", "9"), ("50", "7.5", "9"), ("60", "7.5", "9"),
+                        ("90", "7.5", "9")]
     on_disk = json.loads((run.dir / "summary.json").read_text())
     assert on_disk["final_score"] == pytest.approx(np.mean(returns[-5:])) == summary["final_score"]
     assert on_disk["status"] == "finished" and on_disk["budget_used"] == 100

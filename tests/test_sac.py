@@ -15,7 +15,7 @@ from gymnasium import spaces
 
 import run
 from algorithms import sac
-from conftest import CORRIDOR_LENGTH, TAKEN, binomial_ok, corridor_args, corridor_shaped_reward
+from conftest import CORRIDOR_LENGTH, TAKEN, TIME_COLUMNS, binomial_ok, corridor_args, corridor_shaped_reward
 from hp_hr.hooks import PriorHook
 from hp_hr.schedules import beta_schedule
 from predicates.registry import all_tasks
@@ -25,11 +25,11 @@ TINY = ["--total-steps", "400", "--learning-starts", "150", "--batch-size", "32"
 
 
 def _evals(run_dir) -> list[list[str]]:
-    """evals.csv without the wall-clock column."""
+    """evals.csv without the time columns (wall_s, eval_s)."""
     with open(f"{run_dir}/evals.csv") as fh:
         rows = list(csv.reader(fh))
-    drop = rows[0].index("wall_s")
-    return [[v for i, v in enumerate(r) if i != drop] for r in rows]
+    keep = [i for i, col in enumerate(rows[0]) if col not in TIME_COLUMNS]
+    return [[r[i] for i in keep] for r in rows]
 
 
 def _train(root, algo: str, *extra: str, sub: str) -> str:

@@ -24,6 +24,7 @@ import torch
 
 import run as run_py
 from algorithms import sac
+from conftest import TIME_COLUMNS
 from runkeeper.audit import AUDIT_FILE, check_record, read_audit
 from runkeeper.checkpoint import CHECKPOINT_FILE, load_checkpoint
 
@@ -38,11 +39,13 @@ def folder(out: Path, algo: str = "h-sac", env: str = "Pendulum-v1") -> Path:
 
 
 def table(path: Path, drop: str) -> list[list[str]]:
-    """A CSV's rows without one timing column (wall_s of evals.csv, sps of train.csv)."""
+    """A CSV's rows without its timing columns (wall_s and eval_s of evals.csv, sps of train.csv;
+    ``drop`` names one that must be there)."""
     with open(path) as fh:
         rows = list(csv.reader(fh))
-    i = rows[0].index(drop)
-    return [r[:i] + r[i + 1:] for r in rows]
+    assert drop in rows[0]
+    keep = [i for i, col in enumerate(rows[0]) if col not in TIME_COLUMNS]
+    return [[r[i] for i in keep] for r in rows]
 
 
 def same_run(a: Path, b: Path) -> None:
