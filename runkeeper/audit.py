@@ -207,13 +207,17 @@ class AuditLog:
         os.truncate(path, min(size, path.stat().st_size))
         return open(path, "a")
 
-    def load_state_dict(self, state: dict) -> None:
-        """Continue after a checkpoint: records written after it are cut off, so none is duplicated."""
+    def load_state_dict(self, state: dict, step: int = 0) -> None:
+        """Continue after a checkpoint (of training step ``step``): records written after it are cut
+        off, so none is duplicated.  A checkpoint from before the trace (format 2) traces only the
+        episodes of the ``TRACE_AT`` points still ahead."""
         self._next_decision, self._next_reward = state["next_decision"], state["next_reward"]
         if self.fh is not None and state["bytes"] > 0:
             self.fh = self._cut(self.fh, state["bytes"])
         trace = state.get("trace")
-        if trace is not None and self.tfh is not None:
+        if trace is None and self.trace_points:
+            self.tracing, self._traced = False, sum(p <= step for p in self.trace_points)
+        elif trace is not None and self.tfh is not None:
             self._traced, self.tracing, self._trace_t = trace["traced"], trace["tracing"], trace["t"]
             if trace["bytes"] > 0:
                 self.tfh = self._cut(self.tfh, trace["bytes"])
@@ -322,9 +326,9 @@ class Audit:
     def state_dict(self) -> dict:
         return self.log.state_dict()
 
-    def load_state_dict(self, state: dict | None) -> None:
+    def load_state_dict(self, state: dict | None, step: int = 0) -> None:
         if state is not None:
-            self.log.load_state_dict(state)
+            self.log.load_state_dict(state, step)
 
     def close(self) -> None:
         self.log.close()

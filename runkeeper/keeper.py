@@ -45,6 +45,8 @@ from runkeeper.cli import UsageError
 from runkeeper.runlog import Run
 
 CHECKPOINT_FORMAT = 3          # 3: episode statistics in the envs (RecordEpisodeStatistics), evals.csv 8 columns
+#: older formats ``resume`` still reads: 2 is migrated by ``from_format_2``
+READABLE_FORMATS = (2, CHECKPOINT_FORMAT)
 #: arguments a continuation may change: they alter nothing that is computed
 RESUME_FREE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "out", "audit", "audit_records",
                "track", "capture_video")
@@ -172,7 +174,7 @@ class Keeper:
             ckpt = load_checkpoint(self.run.dir, "cpu")
         except Exception as exc:                          # noqa: BLE001 -- a truncated or foreign file
             raise UsageError(f"--resume: {path} cannot be read ({type(exc).__name__}); start over with --fresh") from None
-        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        if not isinstance(ckpt, dict) or ckpt.get("format") not in READABLE_FORMATS:
             raise UsageError(f"--resume: {path} was written by another version of this code (checkpoint "
                              "format differs); start over with --fresh")
         mine, saved = self._fingerprint(self.args), ckpt["args"]
@@ -190,6 +192,8 @@ class Keeper:
         loop, step = dict(ckpt["loop"]), ckpt["step"]
         run_state = ckpt["run"]
         restarted = not set_env_state(self.envs, ckpt["envs"])
+        if ckpt["format"] == 2 and not restarted:
+            from_format_2(self.envs, run_state)
         if restarted:
             print(f"note: the envs of {self.task.name} cannot be saved; resuming at step {step} with freshly "
                   "reset episodes (the continuation is not bit-identical)", file=sys.stderr)
@@ -198,7 +202,7 @@ class Keeper:
             loop["phi_s"] = vector_phi(loop["info"], self.envs.num_envs)
         self.run.load_state_dict(run_state, step)       # (the cut episodes above are not logged)
         self.next_save, self.saved_step = ckpt["next_save"], step
-        self.audit.load_state_dict(ckpt["audit"])
+        self.audit.load_state_dict(ckpt["audit"], step)
         if restarted:
             self.audit.episode_end(step)                  # a traced episode is cut here
         if self.run.tracker is not None:
@@ -232,3 +236,25 @@ class Keeper:
         if self.run.tracker is not None:
             self.run.tracker.close()
 
+
+def from_format_2(envs, run_state: dict) -> None:
+    """Continue a checkpoint of format 2 (before gymnasium's ``RecordEpisodeStatistics``) whose envs
+    were restored: they were built without the statistics layer, and the running return and length
+    of each sub-env's episode were kept in the run state (``ep_ret``, ``ep_len``).  Each restored
+    env gets the layer where ``Task.make_env`` now puts it, under the predicate wrapper, holding
+    those counts, so the episodes that were running finish in train.csv as they would have.  (Where
+    the envs could not be restored, their episodes restarted and the counts are dropped, as before.)"""
+    import gymnasium as gym
+
+    from hp_hr.potential import PredicateWrapper
+    returns, lengths = run_state.get("ep_ret"), run_state.get("ep_len")
+    for i, env in enumerate(envs.envs):
+        host = env if isinstance(env, PredicateWrapper) else None
+        stats = gym.wrappers.RecordEpisodeStatistics(host.env if host is not None else env)
+        stats.episode_start_time = 0.0          # (only the episode's seconds, which train.csv does not log)
+        if returns is not None:
+            stats.episode_returns, stats.episode_lengths = float(returns[i]), int(lengths[i])
+        if host is not None:
+            host.env = stats
+        else:
+            envs.envs[i] = stats

@@ -78,6 +78,14 @@ class CsvLog:
         self.fields = tuple(fields)
         self.path = Path(path)
         new = not path.exists() or path.stat().st_size == 0
+        # a file an earlier version wrote with fewer columns (evals.csv had six before eval_steps and
+        # eval_s) is widened at the first write, not here: a refused resume leaves the folder as it was
+        self._narrow = 0
+        if not new:
+            with open(path, newline="") as fh:
+                header = tuple(next(csv.reader(fh), ()))
+            if header != self.fields and header == self.fields[:len(header)]:
+                self._narrow = len(header)
         self.fh = open(path, "a", newline="")
         if new:
             self._write(self.fields)
@@ -89,15 +97,22 @@ class CsvLog:
         self.fh.flush()
 
     def row(self, **values) -> None:
+        if self._narrow:
+            self.truncate_after(math.inf)
         self._write([_fmt(values.get(f, "")) for f in self.fields])
 
-    def truncate_after(self, step: int) -> None:
-        """Drop rows whose step exceeds ``step`` (rows written after the last checkpoint)."""
+    def truncate_after(self, step: float) -> None:
+        """Drop rows whose step exceeds ``step`` (rows written after the last checkpoint); a narrow
+        file is rewritten with the full header, its old rows' new fields left empty."""
         self.fh.close()
         with open(self.path, newline="") as fh:
             rows = list(csv.reader(fh))
         # a row cut short by a kill has the wrong number of fields: drop it with the rest
         keep = [rows[0]] + [r for r in rows[1:] if len(r) == len(rows[0]) and int(r[0]) <= step]
+        if self._narrow:
+            pad = [""] * (len(self.fields) - self._narrow)
+            keep = [list(self.fields)] + [r + pad for r in keep[1:]]
+            self._narrow = 0
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerows(keep)
         atomic_write(self.path, lambda fh: fh.write(buf.getvalue().encode()))

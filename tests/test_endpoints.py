@@ -106,6 +106,26 @@ def test_load_run_and_early_stopped_seed_matrix(tmp_path):
     assert row["steps_to_80"] == 40 and not row["crossed"]
 
 
+def test_six_and_eight_column_evals_read_alike(tmp_path):
+    """evals.csv before eval_steps/eval_s (six columns), widened on resume (old rows' new fields
+    empty) and as written now (eight): the same curve, the same run record."""
+    steps, returns = [0, 10, 20], [0.0, 1.0, 3.0]
+    eight = write_run(tmp_path / "eight", "T", "ppo", 0, steps, returns)
+    text = (eight / "evals.csv").read_text().splitlines()
+    six = write_run(tmp_path / "six", "T", "ppo", 0, steps, returns)
+    (six / "evals.csv").write_text("".join(",".join(line.split(",")[:6]) + "\n" for line in text))
+    widened = write_run(tmp_path / "widened", "T", "ppo", 0, steps, returns)
+    (widened / "evals.csv").write_text("\n".join([text[0], *(",".join(line.split(",")[:6]) + ",,"
+                                                            for line in text[1:3]), text[3]]) + "\n")
+    assert (six / "evals.csv").read_text().splitlines()[0] == "step,return_mean,return_std,episodes,beta,wall_s"
+    for d in (six, widened, eight):
+        got_steps, got = ep.read_evals(d / "evals.csv", problems := [])
+        np.testing.assert_array_equal(got_steps, steps)
+        np.testing.assert_array_equal(got, returns)
+        assert problems == []
+        np.testing.assert_array_equal(ep.load_run(d).returns, returns)
+
+
 def test_half_written_evals_row_is_ignored(tmp_path):
     d = write_run(tmp_path, "T", "ppo", 0, [0, 10], [0.0, 1.0])
     with open(d / "evals.csv", "a") as fh:
