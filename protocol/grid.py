@@ -16,8 +16,12 @@ imports no algorithm: the runs reach them through run.py.
 Resuming: a run whose ``summary.json`` exists and whose ``config.json`` holds the same values for
 every flag the grid passes (algo, env, seed, tag and the pass-through flags) is skipped; a folder
 without ``summary.json`` (killed, crashed) is run again: run.py continues it from its checkpoint
-if it left one (runkeeper/keeper.py), otherwise from scratch; a finished run whose configuration
-differs from the grid's is run again with ``--fresh``.
+if it left one (runkeeper/keeper.py), otherwise from scratch; a run whose configuration differs
+from the grid's, or whose summary.json says it failed (or cannot be read), is run again with
+``--fresh``.  The runs write their output to files, not to pipes: a grid that dies leaves its runs
+going (they finish; the next grid skips them, or is refused by a folder's lock while one still
+runs); SIGTERM or SIGHUP to the grid stops each running run with a checkpoint, and the same command
+continues them.
 Jobs that map to the same folder are run once.  A crashing run is reported with the tail of its
 stderr and the others go on; the exit status is 1 if any run failed.
 
@@ -36,6 +40,7 @@ import math
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -46,8 +51,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from hp_hr.variants import SECONDARY
-from runkeeper.cli import UsageError
+from hp_hr.variants import SECONDARY, VARIANTS
+from runkeeper.cli import ALIASES, MAX_SEED, UsageError
 from runkeeper.files import write_json_atomic
 from runkeeper.runlog import git_commit, run_dir, versions
 from runkeeper.seeding import PAPER_SEEDS
@@ -134,7 +139,19 @@ def parse_seeds(text: str) -> tuple[int, ...]:
         raise UsageError(f"--seeds: expected 'paper' or comma-separated integers, got {text!r}") from None
     if not seeds:
         raise UsageError("--seeds: no seeds given; use 'paper' or e.g. 0,7,13")
+    if any(s < 0 or s > MAX_SEED for s in seeds):
+        raise UsageError(f"--seeds: every seed must be between 0 and {MAX_SEED}, got {text!r}")
     return seeds
+
+
+def check_algorithms(algos: Sequence[str]) -> None:
+    """Every name in --algo must be an algorithm: a misspelt one is an error, not a silent drop."""
+    import difflib
+    for a in algos:
+        if a not in VARIANTS:
+            close = difflib.get_close_matches(a, list(VARIANTS), n=1)
+            raise UsageError(f"--algo: unknown algorithm {a!r}" + (f" (did you mean {close[0]!r}?)" if close else "")
+                             + f"; choose from {', '.join(VARIANTS)}")
 
 
 def _csv(text: str) -> list[str]:
@@ -194,8 +211,12 @@ def expand(algos: Sequence[str], tasks: Sequence[str], seeds: Sequence[int], fla
 
 
 def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], algos: Sequence[str] = (),
-                  tasks: Sequence[str] = (), registry=None) -> tuple[list[Job], list[str]]:
-    """The jobs of ``--protocol paper|small|quick`` (optionally restricted by --algo / --env) and notes."""
+                  tasks: Sequence[str] = (), registry=None, columns: str = "all") -> tuple[list[Job], list[str]]:
+    """The jobs of ``--protocol paper|small|quick`` (optionally restricted by --algo / --env) and notes.
+
+    ``columns="pairs"`` keeps only each task's (base, H-variant) pairs: the extra columns of
+    ``--protocol small`` (HR only, HP only, RND) and the paper's secondary baselines are left out,
+    so that a grid that cannot finish at once runs the pairs first."""
     registry = registry or _registry()
     known = registry.all_tasks()
     notes = []
@@ -220,10 +241,10 @@ def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], 
         if tasks and task not in tasks:
             continue
         methods = [m for pair in pairs for m in pair]
-        if name == "paper" and any(base == "ppo" for base, _ in pairs):
+        if name == "paper" and columns == "all" and any(base == "ppo" for base, _ in pairs):
             methods += [m for m in SECONDARY if m in known[task].algos]
         variants = [(m, "", ()) for m in methods]
-        if name == "small":
+        if name == "small" and columns == "all":
             variants += [(m, "", ()) for m in SMALL_TASKS[task]["also"]]
             variants += [(m, "hp-only", ("--lam", "0")) for m in SMALL_TASKS[task]["hp_only"]]
         for algo, tag, extra in dict.fromkeys(variants):
@@ -274,15 +295,17 @@ def flag_values(flags: Sequence[str]) -> dict[str, Any]:
             i += 1
             continue
         name, eq, val = tok[2:].partition("=")
+        key = name.replace("-", "_")
+        key = ALIASES.get(key, key)                  # an old name (SAC's --lr) counts as the new one
         if eq:
-            out[name.replace("-", "_")] = val
+            out[key] = val
         elif i + 1 < len(flags) and not flags[i + 1].startswith("--"):
-            out[name.replace("-", "_")] = flags[i + 1]
+            out[key] = flags[i + 1]
             i += 1
-        elif name.startswith("no-"):
-            out[name[3:].replace("-", "_")] = False
+        elif key.startswith("no_"):
+            out[key[3:]] = False
         else:
-            out[name.replace("-", "_")] = True
+            out[key] = True
         i += 1
     return out
 
@@ -302,8 +325,16 @@ def done_status(job: Job, out: str | Path) -> tuple[bool, str]:
     if not (folder / "summary.json").exists():
         return False, "no summary.json" if folder.exists() else "new"
     try:
+        summary = json.loads((folder / "summary.json").read_text())
+        status, reason = summary.get("status", "finished"), summary.get("reason", "")
+    except (OSError, ValueError, AttributeError):
+        return False, "unreadable summary.json"
+    if status != "finished":
+        return False, f"failed earlier ({reason or status})"
+    try:
         args = json.loads((folder / "config.json").read_text())["args"]
-    except (OSError, ValueError, KeyError):
+        args = {ALIASES.get(k, k): v for k, v in args.items()}        # a config from before a rename
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return False, "unreadable config.json"
     want = {"algo": job.algo, "env": job.task, "seed": job.seed, "tag": job.tag,
             **{k: v for k, v in flag_values(job.flags).items() if k not in ("quiet", "out", "fresh", "resume")}}
@@ -338,11 +369,49 @@ def _child_env() -> dict[str, str]:
     return env
 
 
+#: the runs this grid process has started and not yet seen end (a signal to the grid reaches them)
+_RUNNING: set[subprocess.Popen] = set()
+_RUNNING_LOCK = threading.Lock()
+
+
 def execute_command(cmd: list[str], cwd: str, env: dict[str, str] | None = None) -> tuple[int, str, str, float]:
-    """Run one command; (returncode, stdout, stderr, seconds).  Also the body of the Ray task."""
+    """Run one command; (returncode, stdout, stderr, seconds).  Also the body of the Ray task.
+    The run writes its output to files, not to a pipe: if the grid dies, the run is not killed by
+    a broken pipe at its next print but finishes (or is stopped by the signal the grid passes on)."""
+    import tempfile
     t0 = time.perf_counter()
-    res = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
-    return res.returncode, res.stdout, res.stderr, time.perf_counter() - t0
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=out, stderr=err, stdin=subprocess.DEVNULL)
+        with _RUNNING_LOCK:
+            _RUNNING.add(proc)
+        try:
+            rc = proc.wait()
+        finally:
+            with _RUNNING_LOCK:
+                _RUNNING.discard(proc)
+        out.seek(0)
+        err.seek(0)
+        return rc, out.read(), err.read(), time.perf_counter() - t0
+
+
+def _pass_signal_on(signum: int, frame: Any) -> None:
+    """SIGTERM/SIGHUP to the grid: each running run gets SIGTERM, checkpoints and stops unfinished
+    (the same grid command continues it); then the grid ends with 128 + signum."""
+    with _RUNNING_LOCK:
+        procs = list(_RUNNING)
+    for proc in procs:
+        try:
+            proc.send_signal(signal.SIGTERM)
+        except OSError:
+            pass
+    for proc in procs:
+        try:
+            proc.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    print(f"grid: {signal.Signals(signum).name}: {len(procs)} running run(s) stopped with a checkpoint; "
+          "the same command continues them", file=sys.stderr)
+    os._exit(128 + signum)
 
 
 def _log_path(out: Path, job: Job) -> Path:
@@ -492,8 +561,9 @@ def run_grid(jobs: Sequence[Job], out: str | Path, workers: int = 1, backend: st
         done, why = done_status(j, out)
         if done:
             outcomes.append(Outcome(j, "skipped"))
-        elif why.startswith("config changed"):
-            # start over: a checkpoint left there belongs to the old configuration
+        elif why.startswith(("config changed", "unreadable", "failed earlier")):
+            # start over: a checkpoint left there belongs to the old configuration or to a run that
+            # failed (run.py refuses a folder that holds a finished or failed run unless --fresh)
             report(f"re-running {j.label()} from scratch: {why}")
             todo.append(Job(j.algo, j.task, j.seed, j.tag, j.flags + ("--fresh",)))
         else:
@@ -501,13 +571,20 @@ def run_grid(jobs: Sequence[Job], out: str | Path, workers: int = 1, backend: st
             todo.append(j)
     report(f"grid: {len(outcomes) + len(todo)} runs, {len(outcomes)} already finished, {len(todo)} to run "
            f"({backend}, {workers} worker{'s' * (workers != 1)}) -> {out}")
-    with GpuSampler(out) as gpu:
-        if backend == "local":
-            outcomes += run_local(todo, out, workers, Path(entry), report)
-        elif backend == "ray":
-            outcomes += run_ray(todo, out, workers, Path(entry), ray_address, report)
-        else:
-            raise UsageError(f"--backend: expected local or ray, got {backend!r}")
+    passing_on = backend == "local" and threading.current_thread() is threading.main_thread()
+    before = {signum: signal.signal(signum, _pass_signal_on) for signum in (signal.SIGTERM, signal.SIGHUP)} \
+        if passing_on else {}
+    try:
+        with GpuSampler(out) as gpu:
+            if backend == "local":
+                outcomes += run_local(todo, out, workers, Path(entry), report)
+            elif backend == "ray":
+                outcomes += run_ray(todo, out, workers, Path(entry), ray_address, report)
+            else:
+                raise UsageError(f"--backend: expected local or ray, got {backend!r}")
+    finally:
+        for signum, handler in before.items():
+            signal.signal(signum, handler)
     info = {**(info or {}), **gpu.summary(), "backend": backend, "workers": workers}
     manifest = _manifest(out, argv, info, outcomes, started)
     write_json_atomic(out / "manifest.json", manifest)
@@ -541,7 +618,10 @@ def select_config(out: Path, task: str, base: str, candidates: dict[str, tuple[s
     held-out seeds (threshold from the base algorithm's curve on the same seeds); ties go to the
     higher median final score, then to the first candidate listed."""
     from protocol import endpoints as ep
-    base_runs = [ep.load_run(run_dir(out, task, base, s)) for s in seeds]
+    try:
+        base_runs = [ep.load_run(run_dir(out, task, base, s)) for s in seeds]
+    except ep.RunFolderError as exc:                   # e.g. a baseline run that failed: no threshold to tune on
+        raise UsageError(f"--tune: the baseline {base} on {task} cannot be used ({exc}); rerun it with --fresh") from None
     thr = ep.baseline_threshold(base_runs)
     base_med = float(np.median([ep.run_endpoints(r, thr)["steps_to_80"] for r in base_runs]))
     rows = []
@@ -659,8 +739,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--protocol", default="", choices=["", "paper", "small", "quick"],
                    help="paper: the 10 tasks x pairs x 10 seeds at the paper's budgets; small: the reduced-budget "
                         "replication of README 'Results' (10 seeds, CPU-sized budgets); quick: minutes on a laptop")
+    p.add_argument("--columns", default="all", choices=["all", "pairs"],
+                   help="with --protocol: 'pairs' runs only each task's (base, H-variant) pairs, the extra columns later")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="runs at a time (default: the cores)")
-    p.add_argument("--backend", default="local", choices=["local", "ray"])
+    p.add_argument("--backend", default="local", choices=["local", "ray"],
+                   help="local (a pool of --workers processes) or ray (one Ray task per run)")
     p.add_argument("--ray-address", default=None, help="address of a running Ray cluster (default: start a local one)")
     p.add_argument("--out", default="runs", help="root of the run folders")
     p.add_argument("--ablation", default="", help="comma-separated: " + ", ".join(ABLATIONS))
@@ -669,6 +752,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="with --tune: the baselines' own knobs, tuned with the same seeds and budget")
     p.add_argument("--report", default="", metavar="RUNS_DIR", help="write the tables and figures for RUNS_DIR")
     p.add_argument("--report-out", default="", help="where the report goes (default: RUNS_DIR/report; --out works too)")
+    p.add_argument("--report-family", default="paper", choices=["paper", "full"],
+                   help="Holm's primary family: one primary pair per task (paper, Sec. VI) or every pair (full)")
     p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
     p.add_argument("--entry", default=str(RUN_PY), help=argparse.SUPPRESS)   # tests: a fake run.py
     return p
@@ -686,12 +771,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         from protocol import report
         # the issue spells it --report RUNS_DIR --out DIR; --report-out says the same
         explicit_out = any(t == "--out" or t.startswith("--out=") for t in argv)
-        return report.main(ns.report, ns.report_out or (ns.out if explicit_out else None))
+        return report.main(ns.report, ns.report_out or (ns.out if explicit_out else None), family=ns.report_family)
 
     if ns.workers < 1:
         raise UsageError(f"--workers: must be >= 1, got {ns.workers}")
+    if ns.backend == "ray" and not ns.dry_run:
+        try:                                  # before any folder is made, not once the grid has started
+            import ray  # noqa: F401
+        except ImportError:
+            raise UsageError(f"--backend ray: the 'ray' package is missing; pip install {RAY_PIN}") from None
     seeds = parse_seeds(ns.seeds) if ns.seeds else None
     algos, tasks = _csv(ns.algo), _csv(ns.env)
+    check_algorithms(algos)
     ablations = _csv(ns.ablation)
     for ab in ablations:
         ablation_variants("h-x", ab)             # validates the name
@@ -711,7 +802,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return run_tuning(h_algos, tasks, passthrough, Path(ns.out) / "tune", ns.workers, ns.backend,
                           ns.ray_address, Path(ns.entry), argv, base_knobs=parse_knobs(ns.tune_base))
     if ns.protocol:
-        jobs, notes = protocol_jobs(ns.protocol, seeds, passthrough, algos, tasks)
+        jobs, notes = protocol_jobs(ns.protocol, seeds, passthrough, algos, tasks, columns=ns.columns)
         if ablations:
             jobs = _dedupe(jobs + [Job(j.algo, j.task, j.seed, tag, j.flags + extra) for j in jobs
                                    for ab in ablations for tag, extra in ablation_variants(j.algo, ab)])
@@ -725,9 +816,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("note: " + n)
     if not jobs:
         raise UsageError("the grid is empty after leaving out unavailable combinations")
-    if ns.dry_run:
-        for j in jobs:
-            print(" ".join(j.command(Path(ns.out).resolve(), ns.entry)))
+    if ns.dry_run:                                   # the commands, each with its estimated CPU cost
+        from protocol import cost
+        known = _registry().all_tasks()
+        estimates = cost.estimate(jobs, {t: known[t] for t in {j.task for j in jobs}})
+        for j, cpu_s in estimates:
+            est = f"~{cpu_s / 3600:.2f} CPU-h" if cpu_s == cpu_s else "not measured"
+            print(" ".join(j.command(Path(ns.out).resolve(), ns.entry)) + f"    # {est}")
+        for line in cost.summary_lines(estimates):
+            print(line)
         return 0
     info = {"protocol": ns.protocol or "custom", "seeds": sorted({j.seed for j in jobs}),
             "ablations": ablations, "passthrough": list(passthrough), "notes": notes}
