@@ -125,6 +125,24 @@ MUTATIONS = (
     M("rnd-no-intrinsic-advantage", "RND: the policy gets A_E only", "algorithms/rnd_ppo.py",
       "advantages = adv_e + int_weight * adv_i", "advantages = adv_e + 0.0 * adv_i",
       ("tests/test_rnd_ppo.py::test_intrinsic_gae_normalisation_and_combined_advantage",)),
+    # ---- run-keeping: episode statistics, evaluation cost, old run folders, TensorBoard ------------
+    M("train-csv-length-off-by-one", "train.csv: an episode's length not the one RecordEpisodeStatistics reported",
+      "runkeeper/runlog.py", 'ret, length = float(stats["r"][i]), int(stats["l"][i])',
+      'ret, length = float(stats["r"][i]), int(stats["l"][i]) + 1',
+      ("tests/test_runlog.py::test_folder_files_and_columns",)),
+    M("eval-steps-one-env", "evals.csv: eval_steps counts the vector steps, not every sub-env's",
+      "runkeeper/runlog.py", "return returns.tolist(), calls * n", "return returns.tolist(), calls",
+      ("tests/test_runlog.py::test_folder_files_and_columns",)),
+    M("format-2-return-lost", "resuming format 2: the running episodes' returns are dropped",
+      "runkeeper/keeper.py", "stats.episode_returns, stats.episode_lengths = float(returns[i]), int(lengths[i])",
+      "stats.episode_lengths = int(lengths[i])",
+      ("tests/test_resume_format2.py",)),
+    M("format-2-csv-not-widened", "resuming format 2: evals.csv keeps its six-column header",
+      "runkeeper/runlog.py", "self._narrow = len(header)", "self._narrow = 0",
+      ("tests/test_resume_format2.py",)),
+    M("tensorboard-wrong-tag", "--track: value_loss not under CleanRL's losses/value_loss",
+      "runkeeper/track.py", '"value_loss": "losses/value_loss"', '"value_loss": "losses/v_loss"',
+      ("tests/test_track.py::test_tensorboard_event_file_has_the_documented_tags_and_the_csv_numbers",)),
 )
 
 

@@ -119,3 +119,19 @@ def test_the_refusal_of_a_failed_run_mentions_a_checkpoint_only_when_there_is_on
     with pytest.raises(UsageError) as exc:
         _run(tmp_path)
     assert "status 'failed'" in str(exc.value) and "checkpoint" not in str(exc.value)
+
+
+def test_starting_over_removes_what_the_last_run_left(tmp_path):
+    """A run that starts over leaves nothing of the last one: its trace, page, event files, videos."""
+    folder = tmp_path / "CartPole-v1" / "dqn" / "seed0"
+    left = ["trace.jsonl", "explain.html", "events.out.tfevents.1.host.0", "videos/eval-step0.mp4",
+            "summary.json", "evals.csv"]
+    for name in left:
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_text("{}")
+    (folder / "notes.txt").write_text("mine")                 # a file the run never writes stays
+    run, _ = _run(tmp_path, fresh=True)
+    assert not any((folder / name).exists() for name in left if name != "evals.csv")
+    assert (folder / "evals.csv").read_text().startswith("step,")   # written anew
+    assert (folder / "notes.txt").read_text() == "mine"
+    run.finish(0)
