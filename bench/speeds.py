@@ -48,11 +48,11 @@ def child(algo: str, env: str, steps: int, episodes: int) -> dict:
     stats = {"eval_cpu": 0.0}
     real_evaluate = Run.evaluate
 
-    def timed_evaluate(self, policy):
+    def timed_evaluate(self, policy, *a, **kw):
         t0 = time.process_time()
-        returns = real_evaluate(self, policy)
+        result = real_evaluate(self, policy, *a, **kw)        # (returns, env steps)
         stats["eval_cpu"] += time.process_time() - t0
-        return returns
+        return result
 
     Run.evaluate = timed_evaluate
     extra = []

@@ -150,6 +150,19 @@ CASES: list[Case] = [
     Case("--out not writable", tuple(BASE[:-1]) + ("{tmp}/a_file/runs",), 2, "--out: cannot write to",
          setup="file_in_the_way"),
     Case("--out without room", base(), 2, "MiB free, this run needs about", setup="small_disk"),
+    # ---- watching a run: --track, --capture-video ------------------------------------------------
+    Case("--track with an unknown backend", base("--track", "nope"), 2,
+         "--track: unknown backend 'nope'; choose tensorboard or wandb"),
+    Case("--track wandb without wandb", base("--track", "wandb"), 2,
+         "--track wandb: the optional 'wandb' package is missing (not in requirements.txt); pip install wandb, "
+         "or use --track tensorboard", setup="no_wandb"),
+    Case("--track tensorboard without tensorboard", base("--track", "tensorboard"), 2,
+         "--track: the 'tensorboard' package is missing; pip install -r requirements.txt", setup="no_tensorboard"),
+    Case("--capture-video on a task that does not render", ("--algo", "dqn", "--env", "NanObsCli-v0",
+                                                            "--capture-video", "--quiet", "--out", "{out}"), 2,
+         "--capture-video: NanObsCli-v0 does not render rgb_array frames, so it has no video"),
+    Case("--capture-video without moviepy", base("--capture-video"), 2,
+         "--capture-video: the 'moviepy' package is missing; pip install -r requirements.txt", setup="no_moviepy"),
     # ---- your predicates -------------------------------------------------------------------------
     Case("--predicates without :CLASS", base("--predicates", "examples/my_predicates.py"), 2,
          "--predicates: expected FILE.py:CLASS or MODULE:CLASS"),
@@ -196,6 +209,12 @@ CASES: list[Case] = [
     Case("--explain on records with missing keys", ("--explain", "{tmp}/ex"), 2,
          "line 2: a decision record that cannot be read (KeyError", setup="explain_keys"),
     Case("--explain --last 0", ("--explain", "{run}", "--last", "0"), 2, "--last: must be a positive number"),
+    Case("--explain --html without a trace", ("--explain", "{tmp}/empty", "--html"), 2,
+         "--explain --html: {tmp}/empty/trace.jsonl does not exist", setup="explain_empty"),
+    Case("--explain --html for an episode the trace lacks", ("--explain", "{run}", "--html", "--episode", "9"), 2,
+         "--episode: no traced episode 9; this run traced 0"),
+    Case("--explain --episode without --html", ("--explain", "{run}", "--episode", "0"), 2,
+         "--episode/--html-out: only with --html"),
     Case("--report on a folder without runs", ("--report", "{tmp}/nothing"), 2, "--report: no such folder"),
     Case("--report where summary.json is []", ("--report", "{tmp}/odd"), 2,
          "summary.json holds a JSON list, expected an object", setup="report_list"),
@@ -286,6 +305,8 @@ def _setup(name: str, tmp: Path, out: Path, target: Path, monkeypatch) -> None:
         monkeypatch.delitem(sys.modules, "fake_algo_missing_dep", raising=False)
     elif name == "no_ray":
         monkeypatch.setitem(sys.modules, "ray", None)
+    elif name in ("no_wandb", "no_tensorboard", "no_moviepy"):
+        monkeypatch.setitem(sys.modules, name[3:], None)          # as if the package were not installed
     elif name == "file_in_the_way":
         (tmp / "a_file").write_text("not a folder")
     elif name == "small_disk":
