@@ -6,7 +6,7 @@ An algorithm file creates it once, after its networks, and calls it in a few mar
                     metrics=METRICS, rngs={"replay": rng_replay}, hook=hook)
     if keeper.resuming:  state = keeper.resume()          # the loop's saved variables
     ...
-    keeper.track(reward, terminated, truncated, step)      # training-episode statistics
+    keeper.track(reward, terminated, truncated, step, info)  # training-episode statistics
     keeper.check(step, loss=loss, gradient_norm=g)         # the non-finite guard
     keeper.maybe_evaluate(step, policy, beta_t)            # evaluation (and early stopping)
     keeper.maybe_save(step, obs=obs, ...)                  # checkpoint when due or on SIGTERM/SIGINT
@@ -53,9 +53,12 @@ from runkeeper.cli import ALIASES, UsageError, same_setting
 from runkeeper.files import FolderBusy, FolderLock, remove_stale_temporaries
 from runkeeper.runlog import Run, folder_state, run_dir
 
-CHECKPOINT_FORMAT = 2
+CHECKPOINT_FORMAT = 3          # 3: episode statistics in the envs (RecordEpisodeStatistics), evals.csv 8 columns
+#: older formats ``resume`` still reads: 2 is migrated by ``from_format_2``
+READABLE_FORMATS = (2, CHECKPOINT_FORMAT)
 #: arguments a continuation may change: they alter nothing that is computed
-RESUME_FREE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "out", "audit", "audit_records")
+RESUME_FREE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "out", "audit", "audit_records",
+               "track", "capture_video")
 LOG_BYTES = 64 * 2 ** 20
 #: what stops a run during training and marks it failed (summary.json, exit 1): a non-finite number,
 #: predicates that break their contract after the first observation, a disk that fills up
@@ -89,6 +92,9 @@ class Keeper:
     def __init__(self, args, task, envs, parts: dict[str, Any], metrics=(), rngs: dict | None = None,
                  hook=None, candidates: int = 0):
         self.args, self.task, self.envs = args, task, envs
+        from runkeeper.track import check_capture, tracker_for
+        backends = tracker_for(args)                      # --track: refused now if unknown or not installed
+        check_capture(args, task)                         # --capture-video: the task must render, moviepy installed
         self.parts = {k: v for k, v in parts.items() if v is not None}
         self.rngs = dict(rngs or {})
         # fail now, not hours later: --out must be writable and hold two checkpoints and the logs
@@ -116,6 +122,10 @@ class Keeper:
         except BaseException:
             self.lock.release()
             raise
+        if backends:
+            from runkeeper.track import Tracker
+            self.run.tracker = Tracker(self.run.dir, args, task, backends, resume=self.run.resuming)
+            self.audit.log.listener = self.run.tracker.audit_record   # hp/<sub-score>, hr/<predicate> means
         self.every = int(args.checkpoint_every)
         self.next_save = self.every if self.every > 0 else math.inf
         self.saved_step: int | None = None
@@ -134,8 +144,11 @@ class Keeper:
     def dir(self):
         return self.run.dir
 
-    def track(self, rewards, terminated, truncated, step: int) -> None:
-        self.run.track(rewards, terminated, truncated, step)
+    def track(self, rewards, terminated, truncated, step: int, info: dict | None = None) -> None:
+        """Training-episode statistics (train.csv) from the step's ``info``; tells the audit trail
+        when sub-env 0's episode ended (its traced episodes, runkeeper/audit.py)."""
+        if self.run.track(rewards, terminated, truncated, step, info):
+            self.audit.episode_end(step)
 
     def log(self, step: int, **metrics) -> None:
         self.run.log(step, **metrics)
@@ -201,7 +214,7 @@ class Keeper:
         except Exception as exc:                          # noqa: BLE001 -- a truncated or foreign file
             raise UsageError(f"--resume: {path} cannot be read ({type(exc).__name__}); start over with --fresh") from None
         readable = isinstance(ckpt, dict) and isinstance(ckpt.get("args"), dict)
-        if not readable or ckpt.get("format") != CHECKPOINT_FORMAT:
+        if not readable or ckpt.get("format") not in READABLE_FORMATS:
             raise UsageError(f"--resume: {path} was written by another version of this code (checkpoint "
                              "format differs); start over with --fresh")
         diff = self.differing_settings(self.args, ckpt["args"])
@@ -234,16 +247,22 @@ class Keeper:
             g.bit_generator.state = ckpt["rngs"][k]
         loop, step = dict(ckpt["loop"]), ckpt["step"]
         run_state = ckpt["run"]
-        if not set_env_state(self.envs, ckpt["envs"]):
+        restarted = not set_env_state(self.envs, ckpt["envs"])
+        if ckpt["format"] == 2 and not restarted:
+            from_format_2(self.envs, run_state)
+        if restarted:
             print(f"note: the envs of {self.task.name} cannot be saved; resuming at step {step} with freshly "
                   "reset episodes (the continuation is not bit-identical)", file=sys.stderr)
             self.envs.action_space.seed(self.args.seed + step)
             loop["obs"], loop["info"] = self.envs.reset(seed=self.args.seed + step)
             loop["phi_s"] = vector_phi(loop["info"], self.envs.num_envs)
-            run_state = {**run_state, "ep_ret": None, "ep_len": None}      # the cut episodes are not logged
-        self.run.load_state_dict(run_state, step)
+        self.run.load_state_dict(run_state, step)       # (the cut episodes above are not logged)
         self.next_save, self.saved_step = ckpt["next_save"], step
-        self.audit.load_state_dict(ckpt["audit"])
+        self.audit.load_state_dict(ckpt["audit"], step)
+        if restarted:
+            self.audit.episode_end(step)                  # a traced episode is cut here
+        if self.run.tracker is not None:
+            self.run.tracker.purge_step = step            # TensorBoard drops the events written after it
         set_rng_state(ckpt["rng"])                        # last: nothing above may draw after it
         return {**loop, "step": step}
 
@@ -278,4 +297,29 @@ class Keeper:
             self.audit.close()
         except OSError:                                   # its last bytes on a full disk: a bounded sample
             pass
+        if self.run.tracker is not None:
+            self.run.tracker.close()
         self.lock.release()
+
+
+def from_format_2(envs, run_state: dict) -> None:
+    """Continue a checkpoint of format 2 (before gymnasium's ``RecordEpisodeStatistics``) whose envs
+    were restored: they were built without the statistics layer, and the running return and length
+    of each sub-env's episode were kept in the run state (``ep_ret``, ``ep_len``).  Each restored
+    env gets the layer where ``Task.make_env`` now puts it, under the predicate wrapper, holding
+    those counts, so the episodes that were running finish in train.csv as they would have.  (Where
+    the envs could not be restored, their episodes restarted and the counts are dropped, as before.)"""
+    import gymnasium as gym
+
+    from hp_hr.potential import PredicateWrapper
+    returns, lengths = run_state.get("ep_ret"), run_state.get("ep_len")
+    for i, env in enumerate(envs.envs):
+        host = env if isinstance(env, PredicateWrapper) else None
+        stats = gym.wrappers.RecordEpisodeStatistics(host.env if host is not None else env)
+        stats.episode_start_time = 0.0          # (only the episode's seconds, which train.csv does not log)
+        if returns is not None:
+            stats.episode_returns, stats.episode_lengths = float(returns[i]), int(lengths[i])
+        if host is not None:
+            host.env = stats
+        else:
+            envs.envs[i] = stats
