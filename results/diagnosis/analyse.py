@@ -1,0 +1,142 @@
+"""Why an H-variant lost (or won) against its base on a task: the measurements README "Results"
+quotes, from the run folders under results/diagnosis/<study>/ and results/small/.
+
+    python results/diagnosis/analyse.py                 # every study below
+    python results/diagnosis/analyse.py cartpole-ppo    # one
+
+For each method of a study: the final score (mean of the last five evaluations) as mean ± sd over
+seeds, the steps to 80% of the base's gain (protocol/endpoints.py: first crossing, interpolated, the
+budget where never crossed) as median, Welch's p against the base (scipy), and two readings of the
+prior's effect over training:
+
+  KL      the logged KL(pi' || pi_theta) of the rollouts (train.csv's kl_biased_vs_base), mean over
+          three phases: before 1/3 of the budget, up to the start of the anneal (65%), and the
+          anneal (the last 35%, where beta_t falls to 0);
+  anneal  the mean evaluation over [50%, 65%) of the budget against [85%, 100%]: a drop that only
+          the H-variant shows would be the prior being taken away.
+
+train.csv is not committed (it is large); the KL phases are written to <study>/kl.csv when the
+train.csv files are there and read back from it otherwise, so the committed folders reproduce
+every figure.
+"""
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+sys.path.insert(0, str(ROOT))
+
+from protocol import endpoints as ep  # noqa: E402
+
+#: study name -> (runs folder, task, base, methods compared with it)
+STUDIES = {
+    "cartpole-ppo": (HERE / "cartpole-ppo", "CartPole-v1", "ppo", ("h-ppo", "h-ppo+hp-only", "h-ppo+hr-only")),
+    "cartpole-dqn": (ROOT / "results" / "small", "CartPole-v1", "dqn", ("h-dqn", "h-dqn+hp-only")),
+    "doorkey-ppo": (ROOT / "results" / "small", "MiniGrid-DoorKey-5x5", "ppo", ("h-ppo", "h-ppo+hp-only", "pbrs-ppo")),
+}
+PHASES = ((0.0, 1 / 3), (1 / 3, 0.65), (0.65, 1.0 + 1e-9))
+
+
+def runs(root: Path, task: str, method: str) -> list[ep.RunRecord]:
+    out = []
+    for d in sorted((root / task / method).glob("seed*")):
+        try:
+            out.append(ep.load_run(d))
+        except ep.RunFolderError:
+            pass                                   # unfinished or failed: not used, as in the report
+    return out
+
+
+def kl_phases(run: ep.RunRecord) -> list[float] | None:
+    """Mean logged KL(pi' || pi_theta) in each phase of the budget, from train.csv."""
+    path = Path(run.path) / "train.csv"
+    if not path.exists():
+        return None
+    rows = [r for r in csv.DictReader(path.open()) if r.get("kl_biased_vs_base")]
+    if not rows:
+        return None
+    step = np.array([float(r["step"]) for r in rows]) / run.budget
+    kl = np.array([float(r["kl_biased_vs_base"]) for r in rows])
+    return [float(kl[(step >= a) & (step < b)].mean()) if ((step >= a) & (step < b)).any() else float("nan")
+            for a, b in PHASES]
+
+
+def kl_table(name: str, root: Path, task: str, methods) -> dict[tuple[str, int], list[float]]:
+    """(method, seed) -> KL by phase, computed from train.csv where present, cached in kl.csv."""
+    cache = HERE / name / "kl.csv"
+    table: dict[tuple[str, int], list[float]] = {}
+    if cache.exists():
+        for r in csv.DictReader(cache.open()):
+            table[(r["method"], int(r["seed"]))] = [float(r[f"phase{k}"]) for k in range(len(PHASES))]
+    fresh = False
+    for m in methods:
+        for run in runs(root, task, m):
+            got = kl_phases(run)
+            if got is not None:
+                table[(m, run.seed)], fresh = got, True
+    if fresh and table:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        with cache.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["method", "seed"] + [f"phase{k}" for k in range(len(PHASES))])
+            for (m, s), v in sorted(table.items()):
+                w.writerow([m, s] + [f"{x:.6g}" for x in v])
+    return table
+
+
+def window_mean(run: ep.RunRecord, a: float, b: float) -> float:
+    sel = (run.steps >= a * run.budget) & (run.steps <= b * run.budget)
+    return float(np.mean(run.returns[sel])) if sel.any() else float("nan")
+
+
+def analyse(name: str) -> None:
+    root, task, base, methods = STUDIES[name]
+    base_runs = runs(root, task, base)
+    if not base_runs:
+        print(f"{name}: no finished {base} runs under {root}")
+        return
+    thr = ep.baseline_threshold(base_runs)
+    kl = kl_table(name, root, task, methods)
+    print(f"{name}: {task}, base {base} ({len(base_runs)} seeds); threshold {thr.value:.3f} "
+          f"(s0 {thr.s0:.3f}, plateau {thr.plateau:.3f})")
+    print(f"  {'method':16s} {'n':>2s} {'final mean ± sd':>18s} {'p':>6s} {'steps80 med':>11s} {'p':>6s} "
+          f"{'anneal: 50-65% -> 85-100%':>26s}  KL(pi'||pi) by phase (<1/3, <65%, anneal)")
+    b_final = np.array([ep.final_score(r.returns) for r in base_runs])
+    b_steps = np.array([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in base_runs])
+    for m in (base, *methods):
+        rs = base_runs if m == base else runs(root, task, m)
+        if not rs:
+            print(f"  {m:16s}  0 (no finished runs yet)")
+            continue
+        final = np.array([ep.final_score(r.returns) for r in rs])
+        steps = np.array([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in rs])
+        p_f = stats.ttest_ind(final, b_final, equal_var=False).pvalue if m != base and len(rs) > 1 else float("nan")
+        p_s = stats.ttest_ind(steps, b_steps, equal_var=False).pvalue if m != base and len(rs) > 1 else float("nan")
+        before = np.mean([window_mean(r, 0.50, 0.65) for r in rs])
+        after = np.mean([window_mean(r, 0.85, 1.0) for r in rs])
+        phases = np.array([kl[(m, r.seed)] for r in rs if (m, r.seed) in kl])
+        kl_text = " ".join(f"{v:.4f}" for v in np.nanmean(phases, axis=0)) if len(phases) else "-"
+        sd = np.std(final, ddof=1) if len(final) > 1 else 0.0
+        print(f"  {m:16s} {len(rs):2d} {np.mean(final):9.3f} ± {sd:6.3f} {p_f:6.3f} {np.median(steps):11.0f} "
+              f"{p_s:6.3f} {before:12.3f} -> {after:9.3f}  {kl_text}")
+
+
+def main(argv: list[str]) -> int:
+    names = argv or list(STUDIES)
+    unknown = [n for n in names if n not in STUDIES]
+    if unknown:
+        print(f"analyse.py: unknown study {unknown[0]!r}; choose from {', '.join(STUDIES)}", file=sys.stderr)
+        return 2
+    for n in names:
+        analyse(n)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
