@@ -5,13 +5,15 @@ numbers the golden runs pin)."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import pytest
 
-from protocol import grid, report
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))                      # python tests/test_results.py --write
+
+from protocol import grid, report  # noqa: E402
 BUNDLE = ROOT / "results" / "small"
 TABLES = ("table2_aggregate.csv", "table3_domains.csv", "table_tests.csv", "table_ablation.csv", "per_run.csv",
           "table_vs_paper.csv")
@@ -103,3 +105,40 @@ def test_every_committed_run_comes_from_code_that_computes_the_golden_numbers():
                 now = (ROOT / "tests" / "golden" / case / name).read_text()
                 assert _same_numbers(old, now), f"{cfg}: {algo}'s numbers ({case}/{name}) changed after {commit[:7]}; rerun it"
         checked.add((commit, algo))
+
+
+MARK = "<!-- results table: results/small/report/table_vs_paper.md (python tests/test_results.py --write) -->"
+
+
+def committed_table() -> list[str]:
+    """The table rows of the committed table_vs_paper.md (its title line left out)."""
+    lines = (BUNDLE / "report" / "table_vs_paper.md").read_text().splitlines()
+    return [ln for ln in lines if ln.startswith("|")]
+
+
+def readme_table(text: str) -> tuple[int, int]:
+    """(first, end) line indices of the table under MARK in README.md."""
+    lines = text.splitlines()
+    first = lines.index(MARK) + 1
+    end = first
+    while end < len(lines) and lines[end].startswith("|"):
+        end += 1
+    return first, end
+
+
+def test_the_readme_results_table_is_the_committed_report_table():
+    text = (ROOT / "README.md").read_text()
+    assert MARK in text, "README 'Results' lost its table marker"
+    first, end = readme_table(text)
+    assert text.splitlines()[first:end] == committed_table(), (
+        "README 'Results' differs from results/small/report/table_vs_paper.md: python tests/test_results.py --write")
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] == ["--write"]:
+        path = ROOT / "README.md"
+        lines = path.read_text().splitlines()
+        first, end = readme_table("\n".join(lines))
+        lines[first:end] = committed_table()
+        path.write_text("\n".join(lines) + "\n")
+        print(f"README.md: the Results table rewritten from {BUNDLE / 'report' / 'table_vs_paper.md'}")
