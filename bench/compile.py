@@ -31,7 +31,7 @@ import torch  # noqa: E402
 import torch._inductor.config  # noqa: E402
 
 from floor import cpu_per_call, make_parts  # noqa: E402
-from throughput import median_range, our_run_args, print_machine  # noqa: E402
+from throughput import chosen_cases, median_range, our_run_args, print_machine  # noqa: E402
 
 torch.set_num_threads(1)
 torch._inductor.config.fallback_random = True       # compiled randn = eager randn, so the parameters compare
@@ -57,10 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calls", type=int, default=40, help="updates timed per side per round")
     p.add_argument("--smoke", action="store_true", help="one round of a few calls")
     a = p.parse_args(argv)
-    names = [c for c in a.cases.split(",") if c]
-    for c in names:
-        if c not in CASES:
-            p.error(f"--cases: unknown case {c!r}; choose from {', '.join(CASES)}")
+    names = chosen_cases(p, a.cases, CASES)
     if a.smoke:
         a.rounds, a.calls = 1, 3
     print_machine("torch.compile (inductor, CPU) on the update step vs eager (alternating rounds)")

@@ -43,7 +43,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
-from throughput import median_range, our_run_args, print_machine, run_ours, run_sb3  # noqa: E402
+from throughput import chosen_cases, median_range, our_run_args, print_machine, run_ours, run_sb3  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -207,10 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scale", type=float, default=1.0, help="multiply every budget")
     p.add_argument("--smoke", action="store_true", help="tiny budgets, one round: checks the script starts")
     a = p.parse_args(argv)
-    names = [c for c in a.cases.split(",") if c]
-    for c in names:
-        if c not in CASES:
-            p.error(f"--cases: unknown case {c!r}; choose from {', '.join(CASES)}")
+    names = chosen_cases(p, a.cases, CASES)
     try:
         import stable_baselines3  # noqa: F401
         have_sb3 = True

@@ -46,7 +46,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")      # before numpy loads its BLAS
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
-from throughput import median_range, our_run_args, print_machine, run_ours  # noqa: E402
+from throughput import chosen_cases, median_range, our_run_args, print_machine, run_ours  # noqa: E402
 
 # name -> (base algorithm, task, budget, smoke budget, our extra flags)
 CASES = {
@@ -139,10 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default="", help="also write the figures to this JSON file")
     p.add_argument("--smoke", action="store_true", help="tiny budgets, one pair: checks the script starts")
     a = p.parse_args(argv)
-    names = list(PAPER_CASES) if a.paper else [c for c in a.cases.split(",") if c]
-    for c in names:
-        if c not in CASES:
-            p.error(f"--cases: unknown case {c!r}; choose from {', '.join(CASES)}")
+    names = list(PAPER_CASES) if a.paper else chosen_cases(p, a.cases, CASES)
     if a.smoke:
         a.pairs, names = 1, [c for c in names if c in SMOKE_CASES]
     m = print_machine("HP/HR overhead: base vs H-variant, training wall-clock (alternating A B A B)")

@@ -27,7 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
-from throughput import median_range, print_machine  # noqa: E402
+from throughput import chosen_cases, median_range, print_machine  # noqa: E402
 
 from hp_hr import kernels  # noqa: E402
 from hp_hr.hooks import PriorHook  # noqa: E402
@@ -139,10 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calls", type=int, default=2000, help="decisions per timing")
     p.add_argument("--smoke", action="store_true", help="a few calls, one pair: checks the script starts")
     a = p.parse_args(argv)
-    names = [c for c in a.cases.split(",") if c]
-    for c in names:
-        if c not in CASES:
-            p.error(f"--cases: unknown case {c!r}; choose from {', '.join(CASES)}")
+    names = chosen_cases(p, a.cases, CASES)
     if a.smoke:
         a.pairs, a.calls = 1, 130
     if not kernels.AVAILABLE:

@@ -86,6 +86,16 @@ def machine() -> dict:
             "torch": torch.__version__, "sb3": sb3, "loadavg": [round(x, 2) for x in os.getloadavg()]}
 
 
+def chosen_cases(parser: argparse.ArgumentParser, text: str, known) -> list[str]:
+    """The comma-separated ``--cases`` of a benchmark, each checked against ``known`` (one line and
+    exit 2 for a case that is not there)."""
+    names = [c for c in text.split(",") if c]
+    for c in names:
+        if c not in known:
+            parser.error(f"--cases: unknown case {c!r}; choose from {', '.join(known)}")
+    return names
+
+
 def print_machine(title: str) -> dict:
     m = machine()
     print(f"# {title}")
@@ -340,10 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--profile", action="store_true", help="after each case, cProfile one run of each side")
     p.add_argument("--smoke", action="store_true", help="tiny budgets, one pair: checks the script starts")
     a = p.parse_args(argv)
-    names = [c for c in a.cases.split(",") if c]
-    for c in names:
-        if c not in CASES:
-            p.error(f"--cases: unknown case {c!r}; choose from {', '.join(CASES)}")
+    names = chosen_cases(p, a.cases, CASES)
     if a.smoke:
         a.pairs = 1
         names = [c for c in names if "Pong" not in c]          # ALE start-up is slow; CI checks the rest
