@@ -79,8 +79,8 @@ DOMAIN_TABLES = (("atari", "3a", "Atari-RAM"), ("grid", "3b", "Grid/Planning"), 
 OTHER_TABLE = ("3e", "Other tasks (not in the paper)")
 ENDPOINTS = ("steps_to_80", "final_score", "stability")
 FAMILIES = ("paper", "full")
-# Sec. VI: "H-DQN vs DQN on Atari, H-A2C vs A2C on Grid, H-PPO vs PPO on discrete pixel tasks,
-# H-SAC vs SAC on continuous control" -- the one primary pair of each task
+# Sec. VI names one primary pair per domain: DQN's on Atari, A2C's on the grid tasks, PPO's on
+# Procgen's pixels, SAC's on continuous control
 PRIMARY_BASE = {"atari": "dqn", "grid": "a2c", "procgen": "ppo", "box2d": "sac"}
 BASE_ORDER = ("dqn", "a2c", "ppo", "sac")
 # registry names that are one task of the paper (predicates/box2d.py: Table 3c's SAC pair on LunarLander)

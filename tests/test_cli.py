@@ -30,6 +30,7 @@ import run  # noqa: E402
 from predicates.registry import TaskError, get_task  # noqa: E402
 from runkeeper.cli import CommonArgs, UsageError, resolve  # noqa: E402
 from runkeeper.runlog import run_dir  # noqa: E402
+from test_dqn_reliability import NanObsEnv  # noqa: E402  (its observation turns NaN at step 30)
 
 README = ROOT / "README.md"
 README_HEADING = "### Bad input, and what the program says"
@@ -239,22 +240,6 @@ CASES: list[Case] = [
 # --------------------------------------------------------------------------------------------
 # Running a row
 # --------------------------------------------------------------------------------------------
-
-class NanObsEnv(gym.Env):
-    """A custom env whose observation turns NaN at its 30th step (a user's bug)."""
-
-    observation_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
-    action_space = gym.spaces.Discrete(2)
-
-    def reset(self, seed=None, options=None):
-        super().reset(seed=seed)
-        self.t = 0
-        return np.zeros(3, np.float32), {}
-
-    def step(self, action):
-        self.t += 1
-        return np.full(3, np.nan if self.t >= 30 else 0.1, np.float32), 1.0, False, self.t >= 50, {}
-
 
 if "NanObsCli-v0" not in gym.registry:
     gym.register("NanObsCli-v0", entry_point=NanObsEnv)
