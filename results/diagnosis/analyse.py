@@ -6,8 +6,10 @@ quotes, from the run folders under results/diagnosis/<study>/ and results/small/
 
 For each method of a study: the final score (mean of the last five evaluations) as mean ± sd over
 seeds, the steps to 80% of the base's gain (protocol/endpoints.py: first crossing, interpolated, the
-budget where never crossed) as median, Welch's p against the base (scipy), and two readings of the
-prior's effect over training:
+budget where never crossed) as median, Welch's p against the base (scipy), the same mark read as
+"held" (the first evaluation from which every later one stays at or above it; the budget where
+none does; not an endpoint of the paper, a check on what a first crossing counts), the number of
+seeds that end above the mark, and two readings of the prior's effect over training:
 
   KL      the logged KL(pi' || pi_theta) of the rollouts (train.csv's kl_biased_vs_base), mean over
           three phases: before 1/3 of the budget, up to the start of the anneal (65%), and the
@@ -34,18 +36,26 @@ sys.path.insert(0, str(ROOT))
 
 from protocol import endpoints as ep  # noqa: E402
 
-#: study name -> (runs folder, task, base, methods compared with it)
+#: study name -> (runs folders, searched in order for each method; task; base; methods compared with it)
 STUDIES = {
     "cartpole-ppo": (HERE / "cartpole-ppo", "CartPole-v1", "ppo", ("h-ppo", "h-ppo+hp-only", "h-ppo+hr-only")),
     "cartpole-dqn": (ROOT / "results" / "small", "CartPole-v1", "dqn", ("h-dqn", "h-dqn+hp-only")),
     "doorkey-ppo": (ROOT / "results" / "small", "MiniGrid-DoorKey-5x5", "ppo", ("h-ppo", "h-ppo+hp-only", "pbrs-ppo")),
+    "lunarlander-ppo": ((HERE / "lunarlander-ppo", ROOT / "results" / "small"), "LunarLander-v2", "ppo",
+                        ("h-ppo", "h-ppo+hp-only", "h-ppo+hr-only")),
 }
 PHASES = ((0.0, 1 / 3), (1 / 3, 0.65), (0.65, 1.0 + 1e-9))
 
 
-def runs(root: Path, task: str, method: str) -> list[ep.RunRecord]:
+def method_folder(roots, task: str, method: str) -> Path:
+    """The first of a study's runs folders that holds ``method`` (the first one if none does)."""
+    roots = (roots,) if isinstance(roots, Path) else tuple(roots)
+    return next((r / task / method for r in roots if (r / task / method).is_dir()), roots[0] / task / method)
+
+
+def runs(roots, task: str, method: str) -> list[ep.RunRecord]:
     out = []
-    for d in sorted((root / task / method).glob("seed*")):
+    for d in sorted(method_folder(roots, task, method).glob("seed*")):
         try:
             out.append(ep.load_run(d))
         except ep.RunFolderError:
@@ -67,7 +77,7 @@ def kl_phases(run: ep.RunRecord) -> list[float] | None:
             for a, b in PHASES]
 
 
-def kl_table(name: str, root: Path, task: str, methods) -> dict[tuple[str, int], list[float]]:
+def kl_table(name: str, root, task: str, methods) -> dict[tuple[str, int], list[float]]:
     """(method, seed) -> KL by phase, computed from train.csv where present, cached in kl.csv."""
     cache = HERE / name / "kl.csv"
     table: dict[tuple[str, int], list[float]] = {}
@@ -90,6 +100,15 @@ def kl_table(name: str, root: Path, task: str, methods) -> dict[tuple[str, int],
     return table
 
 
+def steps_held(run: ep.RunRecord, threshold: float) -> float:
+    """Steps of the first evaluation from which every later one is at or above ``threshold``."""
+    below = np.nonzero(run.returns < threshold)[0]
+    if len(below) == 0:
+        return float(run.steps[0])
+    i = int(below[-1]) + 1
+    return float(run.steps[i]) if i < len(run.steps) else float(run.budget)
+
+
 def window_mean(run: ep.RunRecord, a: float, b: float) -> float:
     sel = (run.steps >= a * run.budget) & (run.steps <= b * run.budget)
     return float(np.mean(run.returns[sel])) if sel.any() else float("nan")
@@ -106,7 +125,8 @@ def analyse(name: str) -> None:
     print(f"{name}: {task}, base {base} ({len(base_runs)} seeds); threshold {thr.value:.3f} "
           f"(s0 {thr.s0:.3f}, plateau {thr.plateau:.3f})")
     print(f"  {'method':16s} {'n':>2s} {'final mean ± sd':>18s} {'p':>6s} {'steps80 med':>11s} {'p':>6s} "
-          f"{'anneal: 50-65% -> 85-100%':>26s}  KL(pi'||pi) by phase (<1/3, <65%, anneal)")
+          f"{'held med':>9s} {'end>':>4s} {'anneal: 50-65% -> 85-100%':>26s}  "
+          f"KL(pi'||pi) by phase (<1/3, <65%, anneal)")
     b_final = np.array([ep.final_score(r.returns) for r in base_runs])
     b_steps = np.array([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in base_runs])
     for m in (base, *methods):
@@ -118,13 +138,15 @@ def analyse(name: str) -> None:
         steps = np.array([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in rs])
         p_f = stats.ttest_ind(final, b_final, equal_var=False).pvalue if m != base and len(rs) > 1 else float("nan")
         p_s = stats.ttest_ind(steps, b_steps, equal_var=False).pvalue if m != base and len(rs) > 1 else float("nan")
+        held = np.median([steps_held(r, thr.value) for r in rs])
+        ends_above = sum(ep.final_score(r.returns) >= thr.value for r in rs)
         before = np.mean([window_mean(r, 0.50, 0.65) for r in rs])
         after = np.mean([window_mean(r, 0.85, 1.0) for r in rs])
         phases = np.array([kl[(m, r.seed)] for r in rs if (m, r.seed) in kl])
         kl_text = " ".join(f"{v:.4f}" for v in np.nanmean(phases, axis=0)) if len(phases) else "-"
         sd = np.std(final, ddof=1) if len(final) > 1 else 0.0
         print(f"  {m:16s} {len(rs):2d} {np.mean(final):9.3f} ± {sd:6.3f} {p_f:6.3f} {np.median(steps):11.0f} "
-              f"{p_s:6.3f} {before:12.3f} -> {after:9.3f}  {kl_text}")
+              f"{p_s:6.3f} {held:9.0f} {ends_above:4d} {before:12.3f} -> {after:9.3f}  {kl_text}")
 
 
 def main(argv: list[str]) -> int:
