@@ -77,8 +77,9 @@ def kl_phases(run: ep.RunRecord) -> list[float] | None:
             for a, b in PHASES]
 
 
-def kl_table(name: str, root, task: str, methods) -> dict[tuple[str, int], list[float]]:
-    """(method, seed) -> KL by phase, computed from train.csv where present, cached in kl.csv."""
+def kl_table(name: str, root, task: str, methods, write: bool = True) -> dict[tuple[str, int], list[float]]:
+    """(method, seed) -> KL by phase, computed from train.csv where present, cached in kl.csv
+    (rewritten only with ``write``)."""
     cache = HERE / name / "kl.csv"
     table: dict[tuple[str, int], list[float]] = {}
     if cache.exists():
@@ -90,7 +91,7 @@ def kl_table(name: str, root, task: str, methods) -> dict[tuple[str, int], list[
             got = kl_phases(run)
             if got is not None:
                 table[(m, run.seed)], fresh = got, True
-    if fresh and table:
+    if fresh and table and write:
         cache.parent.mkdir(parents=True, exist_ok=True)
         with cache.open("w", newline="") as fh:
             w = csv.writer(fh)
@@ -114,39 +115,65 @@ def window_mean(run: ep.RunRecord, a: float, b: float) -> float:
     return float(np.mean(run.returns[sel])) if sel.any() else float("nan")
 
 
-def analyse(name: str) -> None:
+def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[dict]]:
+    """The study's threshold and one row per method (the base first) with every figure printed;
+    ``write`` lets it refresh the study's kl.csv."""
     root, task, base, methods = STUDIES[name]
     base_runs = runs(root, task, base)
     if not base_runs:
+        return None, []
+    thr = ep.baseline_threshold(base_runs)
+    kl = kl_table(name, root, task, methods, write)
+
+    def crossing(rs):
+        return np.array([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in rs])
+
+    b_final = np.array([ep.final_score(r.returns) for r in base_runs])
+    b_steps = crossing(base_runs)
+    rows = []
+    for m in (base, *methods):
+        rs = base_runs if m == base else runs(root, task, m)
+        row = {"method": m, "n": len(rs)}
+        rows.append(row)
+        if not rs:
+            continue
+        final = np.array([ep.final_score(r.returns) for r in rs])
+        steps = crossing(rs)
+        compared = m != base and len(rs) > 1
+        phases = np.array([kl[(m, r.seed)] for r in rs if (m, r.seed) in kl])
+        row.update(
+            final=float(np.mean(final)), final_sd=float(np.std(final, ddof=1)) if len(final) > 1 else 0.0,
+            p_final=float(stats.ttest_ind(final, b_final, equal_var=False).pvalue) if compared else float("nan"),
+            steps80=float(np.median(steps)),
+            p_steps=float(stats.ttest_ind(steps, b_steps, equal_var=False).pvalue) if compared else float("nan"),
+            held=float(np.median([steps_held(r, thr.value) for r in rs])),
+            ends_above=int(sum(f >= thr.value for f in final)),
+            before=float(np.mean([window_mean(r, 0.50, 0.65) for r in rs])),
+            after=float(np.mean([window_mean(r, 0.85, 1.0) for r in rs])),
+            kl=[float(v) for v in np.nanmean(phases, axis=0)] if len(phases) else None,
+        )
+    return thr, rows
+
+
+def analyse(name: str) -> None:
+    root, task, base, _ = STUDIES[name]
+    thr, rows = summarise(name)
+    if thr is None:
         print(f"{name}: no finished {base} runs under {root}")
         return
-    thr = ep.baseline_threshold(base_runs)
-    kl = kl_table(name, root, task, methods)
-    print(f"{name}: {task}, base {base} ({len(base_runs)} seeds); threshold {thr.value:.3f} "
+    print(f"{name}: {task}, base {base} ({rows[0]['n']} seeds); threshold {thr.value:.3f} "
           f"(s0 {thr.s0:.3f}, plateau {thr.plateau:.3f})")
     print(f"  {'method':16s} {'n':>2s} {'final mean ± sd':>18s} {'p':>6s} {'steps80 med':>11s} {'p':>6s} "
           f"{'held med':>9s} {'end>':>4s} {'anneal: 50-65% -> 85-100%':>26s}  "
           f"KL(pi'||pi) by phase (<1/3, <65%, anneal)")
-    b_final = np.array([ep.final_score(r.returns) for r in base_runs])
-    b_steps = np.array([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in base_runs])
-    for m in (base, *methods):
-        rs = base_runs if m == base else runs(root, task, m)
-        if not rs:
-            print(f"  {m:16s}  0 (no finished runs yet)")
+    for r in rows:
+        if not r["n"]:
+            print(f"  {r['method']:16s}  0 (no finished runs yet)")
             continue
-        final = np.array([ep.final_score(r.returns) for r in rs])
-        steps = np.array([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in rs])
-        p_f = stats.ttest_ind(final, b_final, equal_var=False).pvalue if m != base and len(rs) > 1 else float("nan")
-        p_s = stats.ttest_ind(steps, b_steps, equal_var=False).pvalue if m != base and len(rs) > 1 else float("nan")
-        held = np.median([steps_held(r, thr.value) for r in rs])
-        ends_above = sum(ep.final_score(r.returns) >= thr.value for r in rs)
-        before = np.mean([window_mean(r, 0.50, 0.65) for r in rs])
-        after = np.mean([window_mean(r, 0.85, 1.0) for r in rs])
-        phases = np.array([kl[(m, r.seed)] for r in rs if (m, r.seed) in kl])
-        kl_text = " ".join(f"{v:.4f}" for v in np.nanmean(phases, axis=0)) if len(phases) else "-"
-        sd = np.std(final, ddof=1) if len(final) > 1 else 0.0
-        print(f"  {m:16s} {len(rs):2d} {np.mean(final):9.3f} ± {sd:6.3f} {p_f:6.3f} {np.median(steps):11.0f} "
-              f"{p_s:6.3f} {held:9.0f} {ends_above:4d} {before:12.3f} -> {after:9.3f}  {kl_text}")
+        kl_text = " ".join(f"{v:.4f}" for v in r["kl"]) if r["kl"] else "-"
+        print(f"  {r['method']:16s} {r['n']:2d} {r['final']:9.3f} ± {r['final_sd']:6.3f} {r['p_final']:6.3f} "
+              f"{r['steps80']:11.0f} {r['p_steps']:6.3f} {r['held']:9.0f} {r['ends_above']:4d} "
+              f"{r['before']:12.3f} -> {r['after']:9.3f}  {kl_text}")
 
 
 def main(argv: list[str]) -> int:

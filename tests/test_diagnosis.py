@@ -1,0 +1,80 @@
+"""results/diagnosis/analyse.py, the script behind README "Results" / "Why, measured": its readings
+of a run, and the figures the README quotes, recomputed from the committed run folders."""
+from __future__ import annotations
+
+import importlib.util
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "results" / "diagnosis" / "analyse.py"
+
+pytestmark = pytest.mark.skipif(not SCRIPT.exists(), reason="no diagnosis committed")
+
+
+@pytest.fixture(scope="module")
+def analyse():
+    spec = importlib.util.spec_from_file_location("analyse", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _run(returns, every=10):
+    from protocol import endpoints as ep
+    steps = np.arange(len(returns), dtype=float) * every
+    return ep.RunRecord(path=Path("."), task="t", method="m", algo="m", tag="", seed=0, steps=steps,
+                        returns=np.asarray(returns, dtype=float), summary={"budget": int(steps[-1])})
+
+
+def test_held_is_the_first_evaluation_after_the_last_one_below_the_mark(analyse):
+    assert analyse.steps_held(_run([0, 5, 1, 6, 7]), 4.0) == 30.0      # crossed at 10, fell, held from 30
+    assert analyse.steps_held(_run([5, 6, 7]), 4.0) == 0.0               # never below
+    assert analyse.steps_held(_run([0, 5, 6, 1]), 4.0) == 30.0           # ends below: the budget
+    assert analyse.steps_held(_run([0, 4, 4]), 4.0) == 10.0              # at the mark counts as held
+
+
+def test_a_study_takes_each_method_from_the_first_folder_that_has_it(analyse, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    (b / "T" / "ppo").mkdir(parents=True)
+    (a / "T" / "h-ppo").mkdir(parents=True)
+    (b / "T" / "h-ppo").mkdir(parents=True)
+    assert analyse.method_folder((a, b), "T", "ppo") == b / "T" / "ppo"
+    assert analyse.method_folder((a, b), "T", "h-ppo") == a / "T" / "h-ppo"
+    assert analyse.method_folder((a, b), "T", "dqn") == a / "T" / "dqn"
+    assert analyse.method_folder(b, "T", "ppo") == b / "T" / "ppo"
+
+
+def _readme() -> str:
+    return re.sub(r"\s+", " ", (ROOT / "README.md").read_text())
+
+
+#: (study, method, what the README says, built from that method's row)
+QUOTES = [
+    ("cartpole-ppo", "ppo", lambda r: f"PPO ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
+    ("cartpole-ppo", "h-ppo", lambda r: f"H-PPO at {r['final']:.0f} ± {r['final_sd']:.0f}"),
+    ("cartpole-ppo", "h-ppo", lambda r: f"Welch p = {r['p_final']:.2f}"),
+    ("cartpole-ppo", "h-ppo+hp-only", lambda r: f"{r['final']:.0f} ± {r['final_sd']:.0f} with HP only"),
+    ("cartpole-ppo", "h-ppo+hr-only", lambda r: f"{r['final']:.0f} ± {r['final_sd']:.0f} with HR only"),
+    ("cartpole-ppo", "h-ppo+hr-only", lambda r: f"falls from {r['before']:.0f} to {r['after']:.0f}"),
+    ("cartpole-ppo", "h-ppo", lambda r: f"{r['kl'][0]:.4f} nats on H-PPO CartPole"),
+    ("cartpole-dqn", "h-dqn+hp-only", lambda r: f"H-DQN ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
+    ("cartpole-dqn", "dqn", lambda r: f"DQN ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
+    ("cartpole-dqn", "h-dqn+hp-only", lambda r: f"(Welch p = {r['p_final']:.2f}"),
+    ("cartpole-dqn", "h-dqn", lambda r: f"With the shaping on it ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
+    ("doorkey-ppo", "h-ppo", lambda r: f"{r['kl'][0]:.4f} falling to {r['kl'][2]:.4f} on DoorKey"),
+]
+
+
+@pytest.mark.parametrize("study,method,quote", QUOTES, ids=[f"{s}-{m}-{i}" for i, (s, m, _) in enumerate(QUOTES)])
+def test_the_readme_quotes_what_analyse_computes_from_the_committed_runs(analyse, study, method, quote):
+    thr, rows = analyse.summarise(study, write=False)
+    assert thr is not None, f"{study}: no finished base runs committed"
+    row = next(r for r in rows if r["method"] == method)
+    assert row["n"] > 0, f"{study}: no finished {method} runs committed"
+    text = quote(row)
+    assert text in _readme(), (f"README no longer says {text!r} ({study}, {method}): run "
+                               f"python results/diagnosis/analyse.py {study} and update README 'Results'")
