@@ -9,7 +9,9 @@ seeds, the steps to 80% of the base's gain (protocol/endpoints.py: first crossin
 budget where never crossed) as median, Welch's p against the base (scipy), the same mark read as
 "held" (the first evaluation from which every later one stays at or above it; the budget where
 none does; not an endpoint of the paper, a check on what a first crossing counts), the number of
-seeds that end above the mark, and two readings of the prior's effect over training:
+seeds that end above the mark, the mean evaluation of the first fifth of the budget (after the
+first evaluation, which every method of a seed shares) with Welch's p against the base, and two
+readings of the prior's effect over training:
 
   KL      the logged KL(pi' || pi_theta) of the rollouts (train.csv's kl_biased_vs_base), mean over
           three phases: before 1/3 of the budget, up to the start of the anneal (65%), and the
@@ -130,6 +132,7 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
 
     b_final = np.array([ep.final_score(r.returns) for r in base_runs])
     b_steps = crossing(base_runs)
+    b_early = np.array([window_mean(r, 1e-9, 0.20) for r in base_runs])
     rows = []
     for m in (base, *methods):
         rs = base_runs if m == base else runs(root, task, m)
@@ -139,6 +142,7 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
             continue
         final = np.array([ep.final_score(r.returns) for r in rs])
         steps = crossing(rs)
+        early = np.array([window_mean(r, 1e-9, 0.20) for r in rs])
         compared = m != base and len(rs) > 1
         phases = np.array([kl[(m, r.seed)] for r in rs if (m, r.seed) in kl])
         row.update(
@@ -148,6 +152,8 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
             p_steps=float(stats.ttest_ind(steps, b_steps, equal_var=False).pvalue) if compared else float("nan"),
             held=float(np.median([steps_held(r, thr.value) for r in rs])),
             ends_above=int(sum(f >= thr.value for f in final)),
+            early=float(np.mean(early)),
+            p_early=float(stats.ttest_ind(early, b_early, equal_var=False).pvalue) if compared else float("nan"),
             before=float(np.mean([window_mean(r, 0.50, 0.65) for r in rs])),
             after=float(np.mean([window_mean(r, 0.85, 1.0) for r in rs])),
             kl=[float(v) for v in np.nanmean(phases, axis=0)] if len(phases) else None,
@@ -164,7 +170,7 @@ def analyse(name: str) -> None:
     print(f"{name}: {task}, base {base} ({rows[0]['n']} seeds); threshold {thr.value:.3f} "
           f"(s0 {thr.s0:.3f}, plateau {thr.plateau:.3f})")
     print(f"  {'method':16s} {'n':>2s} {'final mean ± sd':>18s} {'p':>6s} {'steps80 med':>11s} {'p':>6s} "
-          f"{'held med':>9s} {'end>':>4s} {'anneal: 50-65% -> 85-100%':>26s}  "
+          f"{'held med':>9s} {'end>':>4s} {'early':>9s} {'p':>6s} {'anneal: 50-65% -> 85-100%':>26s}  "
           f"KL(pi'||pi) by phase (<1/3, <65%, anneal)")
     for r in rows:
         if not r["n"]:
@@ -173,6 +179,7 @@ def analyse(name: str) -> None:
         kl_text = " ".join(f"{v:.4f}" for v in r["kl"]) if r["kl"] else "-"
         print(f"  {r['method']:16s} {r['n']:2d} {r['final']:9.3f} ± {r['final_sd']:6.3f} {r['p_final']:6.3f} "
               f"{r['steps80']:11.0f} {r['p_steps']:6.3f} {r['held']:9.0f} {r['ends_above']:4d} "
+              f"{r['early']:9.3f} {r['p_early']:6.3f} "
               f"{r['before']:12.3f} -> {r['after']:9.3f}  {kl_text}")
 
 
