@@ -21,12 +21,38 @@ TABLES = ("table2_aggregate.csv", "table3_domains.csv", "table_tests.csv", "tabl
 pytestmark = pytest.mark.skipif(not (BUNDLE / "report").is_dir(), reason="no results bundle committed")
 
 
+def _git(*args: str) -> str | None:
+    import subprocess
+    try:
+        done = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout if done.returncode == 0 else None
+
+
+def committed_runs(tmp_path: Path) -> Path:
+    """A copy of the run files git tracks under results/small (a study running into that folder
+    adds untracked runs, which the committed report does not hold); results/small itself outside
+    a git checkout."""
+    listed = _git("ls-files", "--", "results/small")
+    if listed is None:
+        return BUNDLE
+    root = tmp_path / "runs"
+    for rel in listed.splitlines():
+        if rel.startswith("results/small/report/"):
+            continue
+        dest = root / Path(rel).relative_to("results/small")
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        dest.write_bytes((ROOT / rel).read_bytes())
+    return root
+
+
 def test_the_report_rebuilt_from_the_committed_runs_gives_the_committed_tables(tmp_path):
-    report.build(BUNDLE, tmp_path, figures=False)
+    report.build(committed_runs(tmp_path), tmp_path / "report", figures=False)
     for name in TABLES:
         committed = BUNDLE / "report" / name
         assert committed.exists(), f"{name} is missing from the bundle: python run.py --report results/small"
-        assert (tmp_path / name).read_text() == committed.read_text(), (
+        assert (tmp_path / "report" / name).read_text() == committed.read_text(), (
             f"{name} differs from a fresh report of results/small: rerun "
             "python run.py --report results/small --report-out results/small/report and commit it")
 
@@ -50,15 +76,6 @@ def test_every_committed_run_is_a_finished_run_of_the_small_protocol():
 #: commits older than the golden runs (tests/golden/, added by 273e1f4) whose numbers are known to be
 #: theirs: 273e1f4 added only the golden files on top of f5708ad
 BEFORE_GOLDEN = {"f5708ad953ce80f1a0f19bde4af200a1b1f43c50"}
-
-
-def _git(*args: str) -> str | None:
-    import subprocess
-    try:
-        done = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return done.stdout if done.returncode == 0 else None
 
 
 def _golden_rows(text: str) -> tuple[list[str], list[list[str]]]:
