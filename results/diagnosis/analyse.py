@@ -19,6 +19,10 @@ readings of the prior's effect over training:
   anneal  the mean evaluation over [50%, 65%) of the budget against [85%, 100%]: a drop that only
           the H-variant shows would be the prior being taken away.
 
+One reading of the shaping's scale is printed under each study: from the audit trail of seed 0 of
+the study's first H-variant (committed in results/small), the mean |lambda (gamma Phi(s') - Phi(s))|
+over the audited steps against the mean |r| of the environment's own reward there.
+
 train.csv is not committed (it is large); the KL phases are written to <study>/kl.csv when the
 train.csv files are there and read back from it otherwise, so the committed folders reproduce
 every figure.
@@ -26,6 +30,7 @@ every figure.
 from __future__ import annotations
 
 import csv
+import json
 import sys
 from pathlib import Path
 
@@ -101,6 +106,19 @@ def kl_table(name: str, root, task: str, methods, write: bool = True) -> dict[tu
             for (m, s), v in sorted(table.items()):
                 w.writerow([m, s] + [f"{x:.6g}" for x in v])
     return table
+
+
+def shaping_scale(roots, task: str, method: str) -> tuple[float, int] | None:
+    """(mean |shaping term| / mean |env reward|, steps) over the audited steps of seed 0's run."""
+    path = method_folder(roots, task, method) / "seed0" / "audit.jsonl"
+    if not path.exists():
+        return None
+    rows = [json.loads(line) for line in path.open()]
+    rewards = np.array([r["reward"] for r in rows if r.get("kind") == "reward"], dtype=np.float64)
+    shaped = np.array([r["shaped"] for r in rows if r.get("kind") == "reward"], dtype=np.float64)
+    if not len(rewards) or not np.abs(rewards).mean() > 0:
+        return None
+    return float(np.abs(shaped - rewards).mean() / np.abs(rewards).mean()), len(rewards)
 
 
 def steps_held(run: ep.RunRecord, threshold: float) -> float:
@@ -181,6 +199,11 @@ def analyse(name: str) -> None:
               f"{r['steps80']:11.0f} {r['p_steps']:6.3f} {r['held']:9.0f} {r['ends_above']:4d} "
               f"{r['early']:9.3f} {r['p_early']:6.3f} "
               f"{r['before']:12.3f} -> {r['after']:9.3f}  {kl_text}")
+    h = STUDIES[name][3][0]
+    scale = shaping_scale(root, task, h)
+    if scale is not None:
+        print(f"  shaping: mean |lambda (gamma Phi' - Phi)| / mean |r| = {scale[0]:.4f} over the {scale[1]} "
+              f"audited steps of {h} seed 0")
 
 
 def main(argv: list[str]) -> int:
