@@ -66,6 +66,21 @@ QUOTES = [
     ("cartpole-dqn", "h-dqn+hp-only", lambda r: f"(Welch p = {r['p_final']:.2f}"),
     ("cartpole-dqn", "h-dqn", lambda r: f"With the shaping on it ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
     ("doorkey-ppo", "h-ppo", lambda r: f"{r['kl'][0]:.4f} falling to {r['kl'][2]:.4f} on DoorKey"),
+    ("lunarlander-ppo", "h-ppo", lambda r: f"holds it at a median of {r['held']:.0f} steps"),
+    ("lunarlander-ppo", "ppo", lambda r: f"and PPO at {r['held']:.0f}"),
+    ("lunarlander-ppo", "h-ppo", lambda r: f"{r['ends_above']} H-PPO seeds"),
+    ("lunarlander-ppo", "ppo", lambda r: f"and {r['ends_above']} PPO seeds end above the mark"),
+    ("lunarlander-ppo", "h-ppo", lambda r: f"over 25k-100k steps is {r['early']:.0f}"),
+    ("lunarlander-ppo", "ppo", lambda r: f"against PPO's {r['early']:.0f}"),
+    ("lunarlander-ppo", "h-ppo", lambda r: f"(Welch p = {r['p_early']:.2f})"),
+    ("lunarlander-ppo", "h-ppo", lambda r: f"{r['kl'][0]:.4f} nats per decision and falls to {r['kl'][2]:.4f}"),
+    ("lunarlander-ppo", "h-ppo", lambda r: f"goes from {r['before']:.0f} at 50-65% of the budget to {r['after']:.0f}"),
+    ("lunarlander-ppo", "h-ppo+hp-only", lambda r: f"HP only ends at {r['final']:.0f} ± {r['final_sd']:.0f} "
+                                                   f"(Welch p = {r['p_final']:.2f}"),
+    ("lunarlander-ppo", "h-ppo+hr-only", lambda r: f"HR only at {r['final']:.0f} ± {r['final_sd']:.0f} "
+                                                   f"(p = {r['p_final']:.2f})"),
+    ("lunarlander-ppo", "h-ppo+hr-only", lambda r: f"and HR only {r['n'] - r['ends_above']} of {r['n']}"),
+    ("lunarlander-ppo", "h-ppo+hp-only", lambda r: f"HP only {r['n'] - r['ends_above']} of {r['n']}"),
 ]
 
 
@@ -78,3 +93,14 @@ def test_the_readme_quotes_what_analyse_computes_from_the_committed_runs(analyse
     text = quote(row)
     assert text in _readme(), (f"README no longer says {text!r} ({study}, {method}): run "
                                f"python results/diagnosis/analyse.py {study} and update README 'Results'")
+
+
+@pytest.mark.parametrize("study,text", [("lunarlander-ppo", "0.0025 of |r| per audited step"),
+                                        ("doorkey-ppo", "on DoorKey it is 1.0409")])
+def test_the_readme_quotes_the_shaping_scale_of_the_committed_audit(analyse, study, text):
+    roots, task, _, methods = analyse.STUDIES[study]
+    got = analyse.shaping_scale(roots, task, methods[0])
+    assert got is not None, f"{study}: seed 0's audit.jsonl of {methods[0]} is not committed"
+    number = re.search(r"\d+\.\d+", text).group()
+    assert f"{got[0]:.4f}" == number, f"{study}: the shaping scale is {got[0]:.4f}, README says {number}"
+    assert text in _readme()
