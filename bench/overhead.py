@@ -6,6 +6,7 @@
     python bench/overhead.py --profile            # also cProfile one H-run per case: where the time goes
     python bench/overhead.py --smoke              # tiny budgets: checks that the script starts
     python bench/overhead.py --paper --pairs 3 --scale 0.5   # the paper pairs only (issue 19's goal)
+    python bench/overhead.py --paper --matched    # H-variant at beta0 = lambda = 1e-9: the same play
 
 Pairs: dqn/h-dqn, a2c/h-a2c, ppo/h-ppo on CartPole-v1 (no lookahead) and MiniGrid-DoorKey-5x5
 (lookahead: the task's exact model predicts every action's reward, Phi and violation), sac/h-sac on
@@ -29,6 +30,16 @@ step 0 and at the end, one episode).  Both sides step the same probed envs (the 
 runs for base runs too, since every run logs Phi): what differs is exactly the hooks -- HP's
 sub-scores, the prior, the hashed memory's updates and the shaping term.  The wrapper's own cost
 (and the lookahead's) is measured by bench/env_speed.py.
+
+``--matched`` runs the H-variant with ``--beta0 1e-9 --lam 1e-9``: every line of HP and HR runs
+(the hook is called whenever beta0 > 0, the shaping whenever lambda > 0), but the actions and
+rewards are the base run's to within 1e-9, so both runs play the same episodes.  The end-to-end
+ratio then is the compute cost of the method alone; without it, it also carries what the
+H-variant's other play costs (an emulator's step costs more in some game states than in others,
+and a run with more episodes resets more often).  The "same play" column says whether the two
+runs ended with the same final evaluation score, which they do when they trained alike.  H-SAC
+cannot be matched this way: its SIR draw picks one of K candidate actions even at beta ~ 0, so it
+plays differently from SAC's single draw (its column says so).
 """
 from __future__ import annotations
 
@@ -138,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--profile", action="store_true", help="cProfile one H-run per case and print the hot spots")
     p.add_argument("--json", default="", help="also write the figures to this JSON file")
     p.add_argument("--smoke", action="store_true", help="tiny budgets, one pair: checks the script starts")
+    p.add_argument("--matched", action="store_true",
+                   help="H-variant at beta0 = lambda = 1e-9: all of HP/HR's code runs, the play stays the base's")
     a = p.parse_args(argv)
     names = list(PAPER_CASES) if a.paper else chosen_cases(p, a.cases, CASES)
     if a.smoke:
@@ -145,7 +158,9 @@ def main(argv: list[str] | None = None) -> int:
     m = print_machine("HP/HR overhead: base vs H-variant, training wall-clock (alternating A B A B)")
     print("# seconds of CPU time of the process (time.process_time, robust to other jobs); wall-clock beside it")
     print(f"{'case':<19} {'lookahead':>9} {'steps':>7} {'base s':>7} {'H s':>7} {'overhead % CPU median [range]':>30}"
-          f" {'overhead % wall median [range]':>31} {'hook % median [range]':>22}")
+          f" {'overhead % wall median [range]':>31} {'hook % median [range]':>22}"
+          + (f" {'same play':>9}" if a.matched else ""))
+    h_extra = ["--beta0", "1e-9", "--lam", "1e-9"] if a.matched else []
     HookClock.install()
     results = {"machine": m, "cases": {}}
     with tempfile.TemporaryDirectory(prefix="hphr-overhead-") as out:
@@ -155,15 +170,16 @@ def main(argv: list[str] | None = None) -> int:
                 steps, extra = smoke_steps, SMOKE_EXTRA.get(algo, [])
             else:
                 steps = max(int(steps * a.scale), 2048 if algo == "ppo" else 1)   # PPO: at least one update
-            base_t, h_t, base_w, h_w, hook_t = [], [], [], [], []
+            base_t, h_t, base_w, h_w, hook_t, same = [], [], [], [], [], []
             if not a.smoke:       # not timed: first-call set-up and lazy imports of both sides
                 for algo_name in (algo, "h-" + algo):
                     run_ours(algo_name, env, 0, smoke_steps, SMOKE_EXTRA.get(algo, []), out)
             for pair in range(a.pairs):
                 b = run_ours(algo, env, 0, steps, extra, out)
                 HookClock.seconds = 0.0
-                h = run_ours("h-" + algo, env, 0, steps, extra, out)
+                h = run_ours("h-" + algo, env, 0, steps, extra + h_extra, out)
                 hook_t.append(HookClock.seconds)
+                same.append(b["summary"].get("final_score") == h["summary"].get("final_score"))
                 base_t.append(b["cpu_seconds"]); h_t.append(h["cpu_seconds"])
                 base_w.append(b["seconds"]); h_w.append(h["seconds"])
             over = 100 * (np.array(h_t) / np.array(base_t) - 1)
@@ -172,12 +188,13 @@ def main(argv: list[str] | None = None) -> int:
             from predicates.registry import get_task
             la = "yes" if get_task(env).has_lookahead else "no"
             print(f"{name:<19} {la:>9} {steps:>7,} {np.median(base_t):>7.2f} {np.median(h_t):>7.2f} "
-                  f"{median_range(over):>30} {median_range(over_w):>31} {median_range(hook):>22}")
+                  f"{median_range(over):>30} {median_range(over_w):>31} {median_range(hook):>22}"
+                  + (f" {sum(same):>4} of {len(same)}" if a.matched else ""))
             sys.stdout.flush()
             results["cases"][name] = {"steps": steps, "lookahead": la, "base_cpu_s": base_t, "h_cpu_s": h_t,
                                       "base_wall_s": base_w, "h_wall_s": h_w, "overhead_cpu_pct": over.tolist(),
                                       "overhead_wall_pct": over_w.tolist(), "hook_cpu_s": hook_t,
-                                      "hook_pct": hook.tolist()}
+                                      "hook_pct": hook.tolist(), "matched": a.matched, "same_play": same}
             if a.profile:
                 print(profile_h_run("h-" + algo, env, steps, extra, out))
     paper = [n for n in names if n in PAPER_CASES]
