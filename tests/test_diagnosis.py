@@ -81,6 +81,11 @@ QUOTES = [
                                                    f"(p = {r['p_final']:.2f})"),
     ("lunarlander-ppo", "h-ppo+hr-only", lambda r: f"and HR only {r['n'] - r['ends_above']} of {r['n']}"),
     ("lunarlander-ppo", "h-ppo+hp-only", lambda r: f"HP only {r['n'] - r['ends_above']} of {r['n']}"),
+    ("pendulum-sac", "h-sac", lambda r: f"moves the SIR pick by {r['kl'][1]:.4f} nats per decision"),
+    ("pendulum-sac", "h-sac", lambda r: f"and {r['kl'][2]:.4f} while beta anneals"),
+    ("pendulum-sac", "h-sac", lambda r: f"{r['final']:.1f} ± {r['final_sd']:.1f} for H-SAC"),
+    ("pendulum-sac", "sac", lambda r: f"{r['final']:.1f} ± {r['final_sd']:.1f} for SAC"),
+    ("pendulum-sac", "h-sac", lambda r: f"(Welch p = {r['p_final']:.2f}). At"),
 ]
 
 

@@ -13,7 +13,8 @@ seeds that end above the mark, the mean evaluation of the first fifth of the bud
 first evaluation, which every method of a seed shares) with Welch's p against the base, and two
 readings of the prior's effect over training:
 
-  KL      the logged KL(pi' || pi_theta) of the rollouts (train.csv's kl_biased_vs_base), mean over
+  KL      the logged KL(pi' || pi_theta) of the rollouts (train.csv's kl_biased_vs_base; H-SAC's
+          sir_kl, the KL of its SIR pick against a uniform one over the candidates), mean over
           three phases: before 1/3 of the budget, up to the start of the anneal (65%), and the
           anneal (the last 35%, where beta_t falls to 0);
   anneal  the mean evaluation over [50%, 65%) of the budget against [85%, 100%]: a drop that only
@@ -50,8 +51,12 @@ STUDIES = {
     "doorkey-ppo": (ROOT / "results" / "small", "MiniGrid-DoorKey-5x5", "ppo", ("h-ppo", "h-ppo+hp-only", "pbrs-ppo")),
     "lunarlander-ppo": ((HERE / "lunarlander-ppo", ROOT / "results" / "small"), "LunarLander-v2", "ppo",
                         ("h-ppo", "h-ppo+hp-only", "h-ppo+hr-only")),
+    "pendulum-sac": (ROOT / "results" / "small", "Pendulum-v1", "sac", ("h-sac",)),
 }
 PHASES = ((0.0, 1 / 3), (1 / 3, 0.65), (0.65, 1.0 + 1e-9))
+#: train.csv's estimate of KL(pi' || pi_theta): the discrete learners' exact one, H-SAC's from its
+#: SIR pick over the K candidates (hp_hr/sir.py)
+KL_COLUMNS = ("kl_biased_vs_base", "sir_kl")
 
 
 def method_folder(roots, task: str, method: str) -> Path:
@@ -75,11 +80,13 @@ def kl_phases(run: ep.RunRecord) -> list[float] | None:
     path = Path(run.path) / "train.csv"
     if not path.exists():
         return None
-    rows = [r for r in csv.DictReader(path.open()) if r.get("kl_biased_vs_base")]
+    rows = list(csv.DictReader(path.open()))
+    col = next((c for c in KL_COLUMNS if rows and c in rows[0]), None)
+    rows = [r for r in rows if col and r.get(col) not in (None, "", "nan")]
     if not rows:
         return None
     step = np.array([float(r["step"]) for r in rows]) / run.budget
-    kl = np.array([float(r["kl_biased_vs_base"]) for r in rows])
+    kl = np.array([float(r[col]) for r in rows])
     return [float(kl[(step >= a) & (step < b)].mean()) if ((step >= a) & (step < b)).any() else float("nan")
             for a, b in PHASES]
 
