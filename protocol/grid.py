@@ -434,15 +434,24 @@ def _uses_gpu(job: Job) -> bool:
     return str(flag_values(job.flags).get("device", "cpu")).startswith("cuda")
 
 
+def _unless_done(job: Job, out: Path, entry: Path, env: dict[str, str]):
+    """Run the job, unless its run has been finished since the grid planned it (by another grid
+    or a hand-started run into the same folder): then None, and the job counts as skipped."""
+    if done_status(job, out)[0]:
+        return None
+    return execute_command(job.command(out, entry), str(REPO), env)
+
+
 def run_local(jobs: Sequence[Job], out: Path, workers: int, entry: Path, report=print) -> list[Outcome]:
     outcomes: list[Outcome] = []
     env = _child_env()
     with cf.ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        futs = {pool.submit(execute_command, j.command(out, entry), str(REPO), env): j for j in jobs}
+        futs = {pool.submit(_unless_done, j, out, entry, env): j for j in jobs}
         for k, fut in enumerate(cf.as_completed(futs), 1):
             job = futs[fut]
             try:
-                o = _record(out, job, *fut.result())
+                got = fut.result()
+                o = Outcome(job, "skipped") if got is None else _record(out, job, *got)
             except Exception as exc:          # could not even start the process
                 o = Outcome(job, "failed", None, 0.0, error=repr(exc))
             outcomes.append(o)

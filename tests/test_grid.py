@@ -35,6 +35,12 @@ FAKE = textwrap.dedent('''
     a, _ = p.parse_known_args()
     with open(Path(a.out) / "calls.log", "a") as fh:
         fh.write(f"{a.env} {a.algo} {a.tag} {a.seed} fresh={a.fresh}\\n")
+    if os.environ.get("FAKE_ALSO_SEED") not in (None, str(a.seed)):
+        import subprocess                          # another process finishes a later run of the grid
+        argv = sys.argv[1:]
+        argv[argv.index("--seed") + 1] = os.environ["FAKE_ALSO_SEED"]
+        env = {k: v for k, v in os.environ.items() if k != "FAKE_ALSO_SEED"}
+        subprocess.run([sys.executable, sys.argv[0], *argv], env=env, check=True)
     d = Path(a.out) / a.env / (a.algo + ("+" + a.tag if a.tag else "")) / f"seed{a.seed}"
     d.mkdir(parents=True, exist_ok=True)
     args = {"algo": a.algo, "env": a.env, "seed": a.seed, "tag": a.tag, "total_steps": a.total_steps,
@@ -184,6 +190,21 @@ def test_a_finished_run_with_an_unreadable_config_is_run_again_fresh(fake, tmp_p
     (out / "T" / "ppo" / "seed0" / "config.json").write_text("{cut short")
     assert grid.main(args) == 0
     assert calls(out) == ["T ppo  0 fresh=False", "T ppo  0 fresh=True"]
+
+
+def test_a_run_finished_by_another_process_after_planning_is_skipped_not_run(fake, tmp_path, monkeypatch):
+    """Two grids (or a grid and a hand-started run) share a runs folder: a job whose run another
+    process finished while the grid was busy is skipped when its turn comes. (Before, the grid
+    launched it, run.py refused the finished folder, and the grid reported a failure.)"""
+    out = tmp_path / "runs"
+    out.mkdir()
+    monkeypatch.setenv("FAKE_ALSO_SEED", "7")
+    args = ["--algo", "ppo", "--env", "T", "--seeds", "0,7", "--out", str(out), "--entry", str(fake), "--workers", "1"]
+    assert grid.main(args) == 0
+    assert calls(out) == ["T ppo  0 fresh=False", "T ppo  7 fresh=False"]      # seed 7 ran once, not twice
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["counts"] == {"failed": 0, "finished": 1, "skipped": 1}, manifest["counts"]
+    assert grid.done_status(grid.Job("ppo", "T", 7, "", ()), out) == (True, "")
 
 
 def test_a_failed_run_is_run_again_fresh(fake, tmp_path):
