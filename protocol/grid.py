@@ -372,6 +372,9 @@ def _child_env() -> dict[str, str]:
 #: the runs this grid process has started and not yet seen end (a signal to the grid reaches them)
 _RUNNING: set[subprocess.Popen] = set()
 _RUNNING_LOCK = threading.Lock()
+#: set (under the lock) when the grid is being stopped: no run starts after that
+_STOPPING = threading.Event()
+STOPPED_RC = -1                           # execute_command's return code for a run it did not start
 
 
 def execute_command(cmd: list[str], cwd: str, env: dict[str, str] | None = None) -> tuple[int, str, str, float]:
@@ -381,8 +384,10 @@ def execute_command(cmd: list[str], cwd: str, env: dict[str, str] | None = None)
     import tempfile
     t0 = time.perf_counter()
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=out, stderr=err, stdin=subprocess.DEVNULL)
-        with _RUNNING_LOCK:
+        with _RUNNING_LOCK:               # checked and started under the lock the stopping grid takes
+            if _STOPPING.is_set():
+                return STOPPED_RC, "", "not started: the grid was stopped", 0.0
+            proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=out, stderr=err, stdin=subprocess.DEVNULL)
             _RUNNING.add(proc)
         try:
             rc = proc.wait()
@@ -398,6 +403,7 @@ def _pass_signal_on(signum: int, frame: Any) -> None:
     """SIGTERM/SIGHUP to the grid: each running run gets SIGTERM, checkpoints and stops unfinished
     (the same grid command continues it); then the grid ends with 128 + signum."""
     with _RUNNING_LOCK:
+        _STOPPING.set()                   # a worker thread must not start the next queued run now
         procs = list(_RUNNING)
     for proc in procs:
         try:

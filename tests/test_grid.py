@@ -265,6 +265,29 @@ def test_sigterm_to_the_grid_stops_its_runs_unfinished_and_the_same_command_cont
     assert calls(out)[-1] == "T ppo  3 fresh=False"
 
 
+def test_a_grid_being_stopped_starts_no_further_run(tmp_path, monkeypatch):
+    """SIGTERM to a grid stops its running runs; a worker thread freed by one of them must not start
+    the next queued run (it did: that run outlived the grid, orphaned). The handler sets the flag
+    under the lock that starting a run takes."""
+    import signal
+    import threading
+
+    class Exited(Exception):
+        pass
+
+    def no_exit(code):
+        raise Exited(code)
+
+    monkeypatch.setattr(grid, "_STOPPING", threading.Event())
+    monkeypatch.setattr(grid.os, "_exit", no_exit)
+    with pytest.raises(Exited):
+        grid._pass_signal_on(signal.SIGTERM, None)
+    marker = tmp_path / "started"
+    rc, _, err, _ = grid.execute_command([sys.executable, "-c", f"open({str(marker)!r}, 'w').close()"], str(tmp_path))
+    assert rc == grid.STOPPED_RC and "not started" in err
+    assert not marker.exists()
+
+
 def test_the_old_flag_name_lr_counts_as_learning_rate(tmp_path):
     assert grid.flag_values(["--lr", "1e-3", "--no-autotune"]) == {"learning_rate": "1e-3", "autotune": False}
     job = grid.Job("sac", "Pendulum-v1", 0, "", ("--learning-rate", "0.001"))

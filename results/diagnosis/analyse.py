@@ -52,6 +52,7 @@ STUDIES = {
     "lunarlander-ppo": ((HERE / "lunarlander-ppo", ROOT / "results" / "small"), "LunarLander-v2", "ppo",
                         ("h-ppo", "h-ppo+hp-only", "h-ppo+hr-only")),
     "pendulum-sac": (ROOT / "results" / "small", "Pendulum-v1", "sac", ("h-sac",)),
+    "doorkey-a2c": (ROOT / "results" / "small", "MiniGrid-DoorKey-5x5", "a2c", ("h-a2c",)),
 }
 PHASES = ((0.0, 1 / 3), (1 / 3, 0.65), (0.65, 1.0 + 1e-9))
 #: train.csv's estimate of KL(pi' || pi_theta): the discrete learners' exact one, H-SAC's from its
