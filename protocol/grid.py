@@ -51,7 +51,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from hp_hr.variants import SECONDARY, VARIANTS
+from hp_hr.variants import SECONDARY, VARIANTS, base_of
 from runkeeper.cli import ALIASES, MAX_SEED, UsageError
 from runkeeper.files import write_json_atomic
 from runkeeper.runlog import git_commit, run_dir, versions
@@ -79,10 +79,14 @@ QUICK_TASKS = {
 
 # --protocol small: the reduced-budget replication that fits a CPU (README, "Results"): the paper's
 # ten seeds, evaluations every 5% of the budget; "also" are the extra columns (pbrs-ppo = HR only,
-# rnd-ppo) and "hp_only" the H-variants also run with --lam 0 (HP only, tag hp-only)
+# rnd-ppo) and "hp_only" the H-variants also run with --lam 0 (HP only, tag hp-only); "budgets"
+# gives a pair whose base has no plateau by the task's budget a longer one (base algorithm -> steps)
 SMALL_TASKS = {
+    # A2C: at 150k steps all of its first six seeds evaluated 0 throughout, policy entropy at ln 7
+    # (uniform); one seed run to 600k (results/diagnosis/doorkey-a2c-budget) first scored at 540k
+    # and reached 0.96 at 570k. So its pair gets 1M steps, a margin for slower seeds.
     "MiniGrid-DoorKey-5x5": {"budget": 150_000, "episodes": 20, "pairs": (("ppo", "h-ppo"), ("a2c", "h-a2c")),
-                             "also": ("pbrs-ppo",), "hp_only": ("h-ppo",)},
+                             "also": ("pbrs-ppo",), "hp_only": ("h-ppo",), "budgets": {"a2c": 1_000_000}},
     "Sokoban-7x7": {"budget": 300_000, "episodes": 20, "pairs": (("a2c", "h-a2c"), ("ppo", "h-ppo")),
                     "also": ("pbrs-ppo",), "hp_only": ("h-ppo",)},
     "LunarLander-v2": {"budget": 500_000, "episodes": 10, "pairs": (("ppo", "h-ppo"),),
@@ -92,9 +96,11 @@ SMALL_TASKS = {
 }
 
 
-def small_flags(task: str) -> tuple[str, ...]:
+def small_flags(task: str, algo: str = "") -> tuple[str, ...]:
+    """The flags of ``algo``'s runs on ``task`` in --protocol small (its pair's budget)."""
     spec = SMALL_TASKS[task]
-    return ("--no-early-stop", "--total-steps", str(spec["budget"]), "--eval-every", str(spec["budget"] // 20),
+    budget = spec.get("budgets", {}).get(base_of(algo), spec["budget"]) if algo else spec["budget"]
+    return ("--no-early-stop", "--total-steps", str(budget), "--eval-every", str(budget // 20),
             "--eval-episodes", str(spec["episodes"]))
 
 
@@ -250,8 +256,9 @@ def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], 
         for algo, tag, extra in dict.fromkeys(variants):
             if algos and algo not in algos:
                 continue
+            own = small_flags(task, algo) if name == "small" else pflags
             for seed in seeds:
-                jobs.append(Job(algo, task, seed, tag, tuple(pflags) + tuple(flags) + extra))
+                jobs.append(Job(algo, task, seed, tag, tuple(own) + tuple(flags) + extra))
     if not jobs:
         raise UsageError(f"--protocol {name}: no run left after the --algo/--env filters")
     return _dedupe(jobs), notes

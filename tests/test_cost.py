@@ -41,3 +41,13 @@ def test_columns_pairs_leaves_the_extra_columns_for_later():
     assert {(j.task, j.method) for j in pairs} < {(j.task, j.method) for j in every}
     assert not any(j.tag or j.algo in ("pbrs-ppo", "rnd-ppo") for j in pairs)
     assert ("CartPole-v1", "h-dqn+hp-only") in {(j.task, j.method) for j in every}
+
+
+def test_a_pair_without_a_plateau_at_the_task_budget_gets_its_own_in_the_small_protocol():
+    """DoorKey-5x5's A2C pair runs 1M steps (its base learns only after ~540k), its PPO pair and
+    PPO's extra columns 150k; evaluations every 5% of each budget."""
+    from protocol.grid import flag_values, protocol_jobs
+    jobs, _ = protocol_jobs("small", (0,), (), tasks=("MiniGrid-DoorKey-5x5",))
+    got = {j.method: (int(flag_values(j.flags)["total_steps"]), int(flag_values(j.flags)["eval_every"])) for j in jobs}
+    assert got["a2c"] == got["h-a2c"] == (1_000_000, 50_000)
+    assert got["ppo"] == got["h-ppo"] == got["pbrs-ppo"] == got["h-ppo+hp-only"] == (150_000, 7_500)

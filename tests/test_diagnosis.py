@@ -109,3 +109,16 @@ def test_the_readme_quotes_the_shaping_scale_of_the_committed_audit(analyse, stu
     number = re.search(r"\d+\.\d+", text).group()
     assert f"{got[0]:.4f}" == number, f"{study}: the shaping scale is {got[0]:.4f}, README says {number}"
     assert text in _readme()
+
+
+def test_the_readme_quotes_the_doorkey_a2c_budget_probe():
+    """The run that set DoorKey-5x5's A2C budget (protocol/grid.py SMALL_TASKS): 0 up to 510k steps."""
+    import csv
+    path = ROOT / "results" / "diagnosis" / "doorkey-a2c-budget" / "MiniGrid-DoorKey-5x5" / "a2c" / "seed0" / "evals.csv"
+    rows = [(int(r["step"]), float(r["return_mean"])) for r in csv.DictReader(path.open())]
+    first = next(step for step, ret in rows if ret > 0)
+    assert all(ret == 0 for step, ret in rows if step < first)
+    after = dict(rows)
+    text = (f"scored 0 up to {first - 30000} steps, then {after[first]:.2f} at {first} and "
+            f"{after[first + 30000]:.2f} at {first + 30000}")
+    assert text in _readme(), text

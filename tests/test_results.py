@@ -60,7 +60,11 @@ def test_the_report_rebuilt_from_the_committed_runs_gives_the_committed_tables(t
 def test_every_committed_run_is_a_finished_run_of_the_small_protocol():
     jobs, _ = grid.protocol_jobs("small", None, ())
     expected = {job.folder(BUNDLE): job for job in jobs}
-    folders = [p.parent for p in BUNDLE.glob("*/*/seed*/config.json")]
+    listed = _git("ls-files", "--", "results/small")
+    if listed is None:                             # not a git checkout: every folder there
+        folders = [p.parent for p in BUNDLE.glob("*/*/seed*/config.json")]
+    else:                                          # the committed runs, not a running study's others
+        folders = [(ROOT / rel).parent for rel in listed.splitlines() if rel.endswith("/config.json")]
     assert folders, "results/small holds no run"
     for folder in folders:
         job = expected.get(folder)
