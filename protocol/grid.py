@@ -326,11 +326,29 @@ def _same(want: Any, have: Any) -> bool:
         return str(want) == str(have)
 
 
+def _config_diff(job: Job, folder: Path) -> list[str] | None:
+    """The job's values that the folder's config.json does not hold ("key=old->new"); None when
+    there is no readable config.json."""
+    try:
+        args = json.loads((folder / "config.json").read_text())["args"]
+        args = {ALIASES.get(k, k): v for k, v in args.items()}        # a config from before a rename
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    want = {"algo": job.algo, "env": job.task, "seed": job.seed, "tag": job.tag,
+            **{k: v for k, v in flag_values(job.flags).items() if k not in ("quiet", "out", "fresh", "resume")}}
+    return [f"{k}={args.get(k, '?')}->{want[k]}" for k, v in want.items() if k not in args or not _same(v, args[k])]
+
+
 def done_status(job: Job, out: str | Path) -> tuple[bool, str]:
-    """(True, "") if the run's folder holds a summary.json and a config with the job's values."""
+    """(True, "") if the run's folder holds a summary.json and a config with the job's values.
+    An unfinished run whose config differs is "config changed" too: run.py would refuse to continue
+    its checkpoint with other settings, so the grid must start it over."""
     folder = job.folder(out)
     if not (folder / "summary.json").exists():
-        return False, "no summary.json" if folder.exists() else "new"
+        if not folder.exists():
+            return False, "new"
+        diff = _config_diff(job, folder)
+        return (False, "config changed (unfinished): " + ", ".join(diff)) if diff else (False, "no summary.json")
     try:
         summary = json.loads((folder / "summary.json").read_text())
         status, reason = summary.get("status", "finished"), summary.get("reason", "")
@@ -338,16 +356,11 @@ def done_status(job: Job, out: str | Path) -> tuple[bool, str]:
         return False, "unreadable summary.json"
     if status != "finished":
         return False, f"failed earlier ({reason or status})"
-    try:
-        args = json.loads((folder / "config.json").read_text())["args"]
-        args = {ALIASES.get(k, k): v for k, v in args.items()}        # a config from before a rename
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+    diff = _config_diff(job, folder)
+    if diff is None:
         return False, "unreadable config.json"
-    want = {"algo": job.algo, "env": job.task, "seed": job.seed, "tag": job.tag,
-            **{k: v for k, v in flag_values(job.flags).items() if k not in ("quiet", "out", "fresh", "resume")}}
-    diff = [k for k, v in want.items() if k not in args or not _same(v, args[k])]
     if diff:
-        return False, "config changed: " + ", ".join(f"{k}={args.get(k, '?')}->{want[k]}" for k in diff)
+        return False, "config changed: " + ", ".join(diff)
     return True, ""
 
 

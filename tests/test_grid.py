@@ -180,6 +180,21 @@ def test_changed_config_is_run_again_fresh(fake, tmp_path):
     assert cfg["args"]["total_steps"] == 200
 
 
+def test_an_unfinished_run_of_another_configuration_is_started_over_fresh(fake, tmp_path, monkeypatch):
+    """A killed run of the old budget left config.json (and a checkpoint) but no summary.json: run.py
+    refuses to continue a checkpoint with other settings, so the grid passes --fresh. (Before, it
+    launched the run without --fresh, and it failed the same way at every grid run.)"""
+    out = tmp_path / "runs"
+    out.mkdir()
+    args = ["--algo", "ppo", "--env", "T", "--seeds", "0", "--out", str(out), "--entry", str(fake), "--workers", "1"]
+    monkeypatch.setenv("FAKE_CRASH_SEEDS", "0")
+    assert grid.main(args) == 1                                   # crashed: config.json, no summary.json
+    monkeypatch.delenv("FAKE_CRASH_SEEDS")
+    assert grid.done_status(grid.Job("ppo", "T", 0, "", ()), out) == (False, "no summary.json")
+    assert grid.main(args + ["--total-steps", "200"]) == 0
+    assert calls(out) == ["T ppo  0 fresh=False", "T ppo  0 fresh=True"]
+
+
 def test_a_finished_run_with_an_unreadable_config_is_run_again_fresh(fake, tmp_path):
     """run.py refuses a folder holding a finished run unless --fresh: the grid says --fresh whenever it
     cannot tell the configuration is the same."""
