@@ -497,11 +497,11 @@ def run_ray(jobs: Sequence[Job], out: Path, workers: int, entry: Path, address: 
         # the task function lives in this module: Ray's workers must be able to import hp_hr
         ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
                  log_to_driver=False, runtime_env={"env_vars": {"PYTHONPATH": str(REPO)}})
-    task = ray.remote(execute_command)
+    task = ray.remote(_unless_done)           # on the worker: skipped if finished meanwhile, else run
     env = _child_env()
     refs = {}
     for j in jobs:
-        ref = task.options(num_cpus=1, num_gpus=1 if _uses_gpu(j) else 0).remote(j.command(out, entry), str(REPO), env)
+        ref = task.options(num_cpus=1, num_gpus=1 if _uses_gpu(j) else 0).remote(j, out, entry, env)
         refs[ref] = j
     outcomes: list[Outcome] = []
     pending = list(refs)
@@ -509,7 +509,8 @@ def run_ray(jobs: Sequence[Job], out: Path, workers: int, entry: Path, address: 
         ready, pending = ray.wait(pending, num_returns=1)
         job = refs[ready[0]]
         try:
-            o = _record(out, job, *ray.get(ready[0]))
+            got = ray.get(ready[0])
+            o = Outcome(job, "skipped") if got is None else _record(out, job, *got)
         except Exception as exc:              # the task itself died (node lost, ...)
             o = Outcome(job, "failed", None, 0.0, error=repr(exc))
         outcomes.append(o)

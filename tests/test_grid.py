@@ -34,12 +34,14 @@ FAKE = textwrap.dedent('''
     p.add_argument("--fresh", action="store_true")
     a, _ = p.parse_known_args()
     with open(Path(a.out) / "calls.log", "a") as fh:
-        fh.write(f"{a.env} {a.algo} {a.tag} {a.seed} fresh={a.fresh}\\n")
+        other = " (other)" if os.environ.get("FAKE_OTHER") else ""
+        fh.write(f"{a.env} {a.algo} {a.tag} {a.seed} fresh={a.fresh}{other}\\n")
     if os.environ.get("FAKE_ALSO_SEED") not in (None, str(a.seed)):
         import subprocess                          # another process finishes a later run of the grid
         argv = sys.argv[1:]
         argv[argv.index("--seed") + 1] = os.environ["FAKE_ALSO_SEED"]
         env = {k: v for k, v in os.environ.items() if k != "FAKE_ALSO_SEED"}
+        env["FAKE_OTHER"] = "1"
         subprocess.run([sys.executable, sys.argv[0], *argv], env=env, check=True)
     d = Path(a.out) / a.env / (a.algo + ("+" + a.tag if a.tag else "")) / f"seed{a.seed}"
     d.mkdir(parents=True, exist_ok=True)
@@ -216,7 +218,7 @@ def test_a_run_finished_by_another_process_after_planning_is_skipped_not_run(fak
     monkeypatch.setenv("FAKE_ALSO_SEED", "7")
     args = ["--algo", "ppo", "--env", "T", "--seeds", "0,7", "--out", str(out), "--entry", str(fake), "--workers", "1"]
     assert grid.main(args) == 0
-    assert calls(out) == ["T ppo  0 fresh=False", "T ppo  7 fresh=False"]      # seed 7 ran once, not twice
+    assert calls(out) == ["T ppo  0 fresh=False", "T ppo  7 fresh=False (other)"]   # the grid did not run 7
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["counts"] == {"failed": 0, "finished": 1, "skipped": 1}, manifest["counts"]
     assert grid.done_status(grid.Job("ppo", "T", 7, "", ()), out) == (True, "")
@@ -414,6 +416,20 @@ def test_ray_backend_runs_two_tiny_runs(fake, tmp_path):
     assert grid.main(["--algo", "ppo,h-ppo", "--env", "T", "--seeds", "0", "--out", str(out), "--entry", str(fake),
                       "--backend", "ray", "--workers", "2"]) == 0
     assert len(list(out.glob("*/*/seed*/summary.json"))) == 2
+
+
+def test_ray_backend_skips_a_run_another_process_finished_meanwhile(fake, tmp_path, monkeypatch):
+    """As the local pool: a Ray task whose run was finished by someone else since the grid planned
+    it does not launch it again (whatever order Ray runs the two tasks in)."""
+    pytest.importorskip("ray", reason="ray is not installed (pip install " + grid.RAY_PIN + ")")
+    out = tmp_path / "runs"
+    out.mkdir()
+    monkeypatch.setenv("FAKE_ALSO_SEED", "7")
+    assert grid.main(["--algo", "ppo", "--env", "T", "--seeds", "0,7", "--out", str(out), "--entry", str(fake),
+                      "--backend", "ray", "--workers", "1"]) == 0
+    got = calls(out)
+    if "T ppo  7 fresh=False (other)" in got:      # the grid must not have run seed 7 after that
+        assert got[got.index("T ppo  7 fresh=False (other)") + 1:] == [], got
 
 
 def test_tuning_selects_by_median_steps_reduction(fake, tmp_path):
