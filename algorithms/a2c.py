@@ -2,9 +2,9 @@
 
     repeat until the budget is spent:
         collect a T-step rollout (T = 5) from 8 envs:
-            Alg. 2 l.4   sample a ~ pi'(.|s) ∝ pi_theta(a|s) exp(beta_t HP(s, a))     (logits + beta_t HP)
+            Alg. 2 l.4   sample a ~ pi'(.|s) = pi_theta(.|s) tilted by e^(beta_t HP)     (logits + beta_t HP)
             Alg. 2 l.5   s', r, terminated, truncated <- env.step(a)
-            Alg. 2 l.6   r' <- r + lambda (gamma Phi(s') - Phi(s)); store (s, a, r', s', terminated)
+            Alg. 2 l.6   r' <- r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s); store (s, a, r', s', terminated)
         Alg. 2 l.7   returns G and advantages A' on r' (GAE, lambda_GAE = 0.95); a time limit is not
                      terminal: bootstrap from V(real final observation)
         HP memory    feed the TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated_t) - V(s_t)
@@ -152,7 +152,7 @@ def train(args: Args, task) -> dict:
                 with torch.no_grad():
                     head, value = agent(obs_t)
                     dist = agent.dist(head)
-                    # Alg. 2 l.4: sample a ∝ pi_theta(a|s) exp(beta_t HP(s, a)), i.e. from logits + beta_t HP
+                    # Alg. 2 l.4: sample a ∝ pi_theta tilted by e^(beta_t HP), i.e. from logits + beta_t HP
                     if hook is None or (not agent.discrete and beta_t == 0.0):
                         action = dist.sample()
                     elif agent.discrete:
@@ -179,7 +179,7 @@ def train(args: Args, task) -> dict:
                 keeper.check(global_step, observation=next_obs, reward=reward)   # not in Alg. 2: the guard
                 keeper.track(reward, terminated, truncated, global_step, info)
 
-                # Alg. 2 l.6: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s)); store
+                # Alg. 2 l.6: potential-based shaping r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s); store
                 phi_next = next_potential(info, terminated, truncated)
                 r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
                 keeper.audit.reward(global_step, reward, r_shaped, psi_s, info, terminated, truncated)  # Sec. III-D

@@ -13,7 +13,7 @@ the Input line as l.1 and comment lines unnumbered, as everywhere in this projec
     l.5       if rand() < eps: sample a ~ exp{Q(s,.)/tau + beta_t HP(s,.)}
     l.6       else:            a <- argmax_a [Q(s,a) + beta_t HP(s,a)]
     l.7       s', r, done <- env.step(a)
-    l.8       r' <- r + lambda (gamma Phi(s') - Phi(s))              # potential-based shaping
+    l.8       r' <- r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s)              # potential-based shaping
     l.9       store (s, a, r', s', done) in D;  s <- s'
               # TD update
     l.10      sample B from D;  y <- r' + gamma (1 - done) max_a' Qbar(s', a')

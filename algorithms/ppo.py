@@ -6,10 +6,10 @@ This file is Alg. 2 with PPO's update in place of A2C's (Schulman et al. 2017):
     for update = 1 .. U:                                    (U = budget / (num_envs * T))
         lr <- lr0 * (1 - (update - 1) / U)                  learning-rate annealing (not in Alg. 2)
         collect a T-step rollout from num_envs envs:
-            Alg. 2 l.4   sample a ~ pi'(.|s) ∝ pi_theta(a|s) exp(beta_t HP(s, a))   (logits + beta_t HP)
+            Alg. 2 l.4   sample a ~ pi'(.|s) = pi_theta(.|s) tilted by e^(beta_t HP)   (logits + beta_t HP)
                          store log pi_theta(a|s) (not log pi': the loss is unchanged) and V(s)
             Alg. 2 l.5   s', r, terminated, truncated <- env.step(a)
-            Alg. 2 l.6   r' <- r + lambda (gamma Phi(s') - Phi(s)); store (s, a, r', s', terminated)
+            Alg. 2 l.6   r' <- r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s); store (s, a, r', s', terminated)
         Alg. 2 l.7   advantages A' and returns G on r' by GAE(gamma, lambda_GAE); at a time limit the
                      episode is *not* terminal: bootstrap from V(real final observation)
         HP memory    feed the TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated_t) - V(s_t)
@@ -223,7 +223,7 @@ def train(args: Args, task) -> dict:
                 with torch.no_grad():
                     head, value = agent(obs_t)
                     dist = agent.dist(head)
-                    # Alg. 2 l.4: sample a ∝ pi_theta(a|s) exp(beta_t HP(s, a)), i.e. from logits + beta_t HP
+                    # Alg. 2 l.4: sample a ∝ pi_theta tilted by e^(beta_t HP), i.e. from logits + beta_t HP
                     if hook is None or (not agent.discrete and beta_t == 0.0):
                         action = dist.sample()
                     elif agent.discrete:
@@ -252,7 +252,7 @@ def train(args: Args, task) -> dict:
                 keeper.check(global_step, observation=next_obs, reward=reward)   # not in Alg. 2: the guard
                 keeper.track(reward, terminated, truncated, global_step, info)
 
-                # Alg. 2 l.6: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s))
+                # Alg. 2 l.6: potential-based shaping r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s)
                 phi_next = next_potential(info, terminated, truncated)
                 r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
                 keeper.audit.reward(global_step, reward, r_shaped, psi_s, info, terminated, truncated)  # Sec. III-D

@@ -7,7 +7,7 @@ shaped reward r' -- and Sec. IV-D gives the hyperparameters.  docs/design.md §3
 follows the pseudocode below; each numbered line is marked in the code ("# l.7: ...").
 
     Input: actor pi_theta (tanh-squashed Gaussian), critics Q1, Q2, target critics Q1', Q2',
-           temperature alpha, replay D, HP(s, a), Phi(s), beta_t, lambda, gamma
+           temperature alpha, replay D, the prior HP and potential Phi, their strengths beta_t and lambda, gamma
      1  for t = 1 .. budget:
      2      if t <= warm-start:  a ~ Uniform(action box)                       (not in the paper)
      3      elif beta_t == 0:    a ~ pi_theta(.|s)                              (plain SAC)
@@ -15,7 +15,7 @@ follows the pseudocode below; each numbered line is marked in the code ("# l.7: 
      5                           HP_k = HP(s, a_k)   from critics, memory, predicates
      6                           a = a_k with probability softmax_k(beta_t * HP_k)
      7      s', r, terminated, truncated = env.step(a)
-     8      r' = r + lambda * (gamma * Phi(s') - Phi(s))            # Alg. 1 l.8 / Alg. 2 l.6
+     8      r' = r + lambda * dPhi,  dPhi = gamma * Phi(s') - Phi(s)            # Alg. 1 l.8 / Alg. 2 l.6
      9      store (s, a, r', s'_real, terminated) in D                s'_real: final obs at time limits
     10      sample B from D;  a' ~ pi_theta(.|s')
     11      y = r' + gamma * (1 - terminated) * (min_i Q_i'(s', a') - alpha * log pi_theta(a'|s'))
@@ -323,7 +323,7 @@ def train(args: Args, task) -> dict:
             keeper.track(rewards, terminated, truncated, global_step, info)
             done = np.logical_or(terminated, truncated)
 
-            # l.8: potential-based shaping r' = r + lambda (gamma Phi(s') - Phi(s))  (Alg. 1 l.8)
+            # l.8: potential-based shaping r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s)  (Alg. 1 l.8)
             phi_next = next_potential(info, terminated, truncated)      # 0 on termination (docs/design.md §2)
             r_shaped = shaped_reward(rewards, phi_s, phi_next, args.gamma, args.lam)
             keeper.audit.reward(step_t, rewards, r_shaped, psi_s, info, terminated, truncated)     # Sec. III-D

@@ -1,7 +1,7 @@
 """HR: the potential Phi(s) and potential-based shaping (paper Sec. III-B, Lemma 1 of Sec. III-C).
 
     Phi(s)  = sum_j alpha_j * psi_j(s),     psi_j(s) in [0, 1],  alpha on the simplex
-    r'_t    = r_t + lambda * (gamma * Phi(s_{t+1}) - Phi(s_t))
+    r'_t    = r_t + lambda * dPhi_t,   dPhi_t = gamma * Phi(s_{t+1}) - Phi(s_t)
 
 Three pieces live here:
 
@@ -193,7 +193,7 @@ def next_potential(info: dict, terminated: np.ndarray, truncated: np.ndarray) ->
 
 def shaped_reward(reward: np.ndarray, phi_s: np.ndarray, phi_next: np.ndarray, gamma: float,
                   lam: float) -> np.ndarray:
-    """r' = r + lambda * (gamma * Phi(s') - Phi(s))   (Sec. III-B; Alg. 1 l.8, Alg. 2 l.6).
+    """r' = r + lambda * dPhi,  dPhi = gamma * Phi(s') - Phi(s)   (Sec. III-B; Alg. 1 l.8, Alg. 2 l.6).
 
     ``phi_next`` must already be 0 where the episode terminated (see ``next_potential``).
     With ``lam == 0`` the reward is returned unchanged, bit for bit.

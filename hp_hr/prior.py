@@ -2,9 +2,9 @@
 
 From raw sub-scores ``h[b, a, k]`` (k = sama, dana, bheda, danda; built in ``hp_hr/subscores.py``):
 
-    h_hat_k(s, a) = clip((h_k(s, a) - mu_k) / sigma_k, -1, 1)        online z-score, then clip
+    h_hat_k(s, a) = clip(z_k, -1, 1)     z_k: h_k(s, a) as a running z-score (mean mu_k, std sigma_k)
     HP(s, a)      = sum_k w_k * h_hat_k(s, a)                         w on the simplex
-    pi'(a | s)    = pi(a | s) exp(beta_t HP(s, a)) / Z_s               i.e. logits' = logits + beta_t HP
+    pi'(. | s)    = pi(. | s) tilted by e^(beta_t HP), renormalised      i.e. logits' = logits + beta_t HP
 
 and the audit identity of Sec. III-D, which ``decompose`` returns term by term:
 

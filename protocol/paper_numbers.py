@@ -10,26 +10,32 @@ one exists (``COUNTERPART``) and otherwise with the paper's domain median (Table
 """
 from __future__ import annotations
 
-#: Tables 3a-3d: (paper task, pair) -> ((d_steps, d_final, d_stab), (adj p steps, final, stab))
+def _row(steps: tuple[float, float], final: tuple[float, float], stab: tuple[float, float]):
+    """One pair's entry from its (delta %, adjusted p) per endpoint: ((deltas), (p-values))."""
+    return (steps[0], final[0], stab[0]), (steps[1], final[1], stab[1])
+
+
+#: Tables 3a-3d: (paper task, pair) -> ((d_steps, d_final, d_stab), (adj p steps, final, stab)),
+#: written endpoint by endpoint as (delta %, adjusted p)
 PAIRS: dict[tuple[str, str], tuple[tuple[float, float, float], tuple[float, float, float]]] = {
-    ("Breakout-RAM", "DQN→H-DQN"): ((30.1, 5.5, 58.1), (0.0, 1.0, 0.5)),
-    ("Breakout-RAM", "PPO→H-PPO"): ((20.0, 10.9, 14.0), (0.1, 0.2, 1.0)),
-    ("Montezuma-RAM", "DQN→H-DQN"): ((35.7, 3.8, 37.3), (0.0, 1.0, 1.0)),
-    ("Montezuma-RAM", "PPO→H-PPO"): ((32.1, 10.1, 42.8), (0.0, 0.5, 1.0)),
-    ("MsPacman-RAM", "DQN→H-DQN"): ((26.6, 0.5, -31.0), (0.0, 1.0, 1.0)),
-    ("MsPacman-RAM", "PPO→H-PPO"): ((24.7, 3.2, 30.8), (0.0, 1.0, 1.0)),
-    ("Pong-RAM", "DQN→H-DQN"): ((30.4, 13.9, 55.4), (0.0, 0.2, 1.0)),
-    ("Pong-RAM", "PPO→H-PPO"): ((34.4, 5.2, 21.2), (0.0, 1.0, 1.0)),
-    ("SpaceInvaders-RAM", "DQN→H-DQN"): ((19.0, 7.9, 45.5), (0.0, 1.0, 1.0)),
-    ("SpaceInvaders-RAM", "PPO→H-PPO"): ((28.8, -3.2, 35.7), (0.0, 1.0, 1.0)),
-    ("MiniGrid-DoorKey-8x8", "A2C→H-A2C"): ((26.5, 5.7, 61.1), (0.0, 0.0, 1.0)),
-    ("MiniGrid-DoorKey-8x8", "PPO→H-PPO"): ((27.5, 5.8, 63.5), (0.0, 0.1, 1.0)),
-    ("Sokoban-10x10", "A2C→H-A2C"): ((35.7, 2.1, 66.5), (0.0, 1.0, 0.4)),
-    ("Sokoban-10x10", "PPO→H-PPO"): ((30.9, 8.1, 40.0), (0.0, 0.0, 1.0)),
-    ("BipedalWalker-v3", "SAC→H-SAC"): ((19.8, 5.9, 22.5), (0.1, 1.0, 1.0)),
-    ("LunarLander-v2", "PPO→H-PPO"): ((35.5, -0.5, 70.5), (0.0, 0.9, 1.0)),
-    ("LunarLander-v2", "SAC→H-SAC"): ((33.6, 8.9, 40.3), (0.0, 0.3, 1.0)),
-    ("CoinRun", "PPO→H-PPO"): ((26.2, 3.5, 48.2), (0.0, 1.0, 1.0)),
+    ("Breakout-RAM", "DQN→H-DQN"): _row(steps=(30.1, 0.0), final=(5.5, 1.0), stab=(58.1, 0.5)),
+    ("Breakout-RAM", "PPO→H-PPO"): _row(steps=(20.0, 0.1), final=(10.9, 0.2), stab=(14.0, 1.0)),
+    ("Montezuma-RAM", "DQN→H-DQN"): _row(steps=(35.7, 0.0), final=(3.8, 1.0), stab=(37.3, 1.0)),
+    ("Montezuma-RAM", "PPO→H-PPO"): _row(steps=(32.1, 0.0), final=(10.1, 0.5), stab=(42.8, 1.0)),
+    ("MsPacman-RAM", "DQN→H-DQN"): _row(steps=(26.6, 0.0), final=(0.5, 1.0), stab=(-31.0, 1.0)),
+    ("MsPacman-RAM", "PPO→H-PPO"): _row(steps=(24.7, 0.0), final=(3.2, 1.0), stab=(30.8, 1.0)),
+    ("Pong-RAM", "DQN→H-DQN"): _row(steps=(30.4, 0.0), final=(13.9, 0.2), stab=(55.4, 1.0)),
+    ("Pong-RAM", "PPO→H-PPO"): _row(steps=(34.4, 0.0), final=(5.2, 1.0), stab=(21.2, 1.0)),
+    ("SpaceInvaders-RAM", "DQN→H-DQN"): _row(steps=(19.0, 0.0), final=(7.9, 1.0), stab=(45.5, 1.0)),
+    ("SpaceInvaders-RAM", "PPO→H-PPO"): _row(steps=(28.8, 0.0), final=(-3.2, 1.0), stab=(35.7, 1.0)),
+    ("MiniGrid-DoorKey-8x8", "A2C→H-A2C"): _row(steps=(26.5, 0.0), final=(5.7, 0.0), stab=(61.1, 1.0)),
+    ("MiniGrid-DoorKey-8x8", "PPO→H-PPO"): _row(steps=(27.5, 0.0), final=(5.8, 0.1), stab=(63.5, 1.0)),
+    ("Sokoban-10x10", "A2C→H-A2C"): _row(steps=(35.7, 0.0), final=(2.1, 1.0), stab=(66.5, 0.4)),
+    ("Sokoban-10x10", "PPO→H-PPO"): _row(steps=(30.9, 0.0), final=(8.1, 0.0), stab=(40.0, 1.0)),
+    ("BipedalWalker-v3", "SAC→H-SAC"): _row(steps=(19.8, 0.1), final=(5.9, 1.0), stab=(22.5, 1.0)),
+    ("LunarLander-v2", "PPO→H-PPO"): _row(steps=(35.5, 0.0), final=(-0.5, 0.9), stab=(70.5, 1.0)),
+    ("LunarLander-v2", "SAC→H-SAC"): _row(steps=(33.6, 0.0), final=(8.9, 0.3), stab=(40.3, 1.0)),
+    ("CoinRun", "PPO→H-PPO"): _row(steps=(26.2, 0.0), final=(3.5, 1.0), stab=(48.2, 1.0)),
 }
 
 #: Table 3, domain medians (ΔSteps, ΔFinal, ΔStab)

@@ -29,9 +29,9 @@ named in report.md with the reason.
 Comparisons and Holm families (Sec. VI):
 * the pairs: each H-variant ``h-X`` against its parent ``X`` on the same task, found from the
   folders present (any task, any base); 3 endpoints each.  ``family="paper"`` (the default) is the
-  paper's primary family of "10 tasks x 3 endpoints": one primary pair per task (Sec. VI: H-DQN vs
-  DQN on Atari, H-A2C vs A2C on grid/planning, H-PPO vs PPO on Procgen, H-SAC vs SAC on continuous
-  control; a task without that base takes its first pair in the order dqn, a2c, ppo, sac, then by
+  paper's primary family of "10 tasks x 3 endpoints": one primary pair per task (Sec. VI names the
+  base by domain: DQN for Atari, A2C for the grid and planning tasks, PPO for Procgen, SAC for
+  continuous control; a task without that base takes its first pair in the order dqn, a2c, ppo, sac, then by
   name); the other pairs form a family of their own.  ``family="full"`` puts every pair in one
   family.  LunarLanderContinuous-v2 is the paper's LunarLander-v2 (the SAC pair of Table 3c), so
   the two count as one task;

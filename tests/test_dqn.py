@@ -100,7 +100,7 @@ def test_stored_reward_is_shaped_with_zero_potential_at_termination(tmp_path):
     succ = _cartpole_phi(rb.obs[1:n, 0].astype(np.float64))
     np.testing.assert_allclose(ex["phi_next"][:-1][~term[:-1]], succ[~term[:-1]], atol=1e-6)
     assert np.all(ex["phi_next"][term] == 0.0)
-    # r' = r + lambda (gamma Phi(s') - Phi(s))
+    # r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s)
     expected = ex["reward"] + args.lam * (args.gamma * ex["phi_next"] - ex["phi_s"])
     np.testing.assert_allclose(rb.rewards[:n, 0], expected, atol=1e-6)
     assert np.all(ex["violation"][term] == 1.0)                    # CartPole's safety predicate = falling
@@ -173,7 +173,7 @@ def test_h_dqn_acts_by_alg1_l5_l6_with_the_prior(tmp_path):
 
 
 def test_the_replay_holds_the_shaped_reward(tmp_path):
-    """Alg. 1 l.8-9: D stores r' = r + lambda (gamma Phi(s') - Phi(s)), Phi(s') = 0 at termination and
+    """Alg. 1 l.8-9: D stores r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s), Phi(s') = 0 at termination and
     the real final observation's Phi at a truncation, and ``terminated`` only for terminations."""
     args, task = corridor_args(dqn, "h-dqn", tmp_path, total_steps=60, lam=0.7, gamma=0.9, learning_starts=20,
                                batch_size=4)

@@ -92,7 +92,7 @@ def test_h_ppo_with_beta_zero_acts_from_pi_theta(tmp_path):
 
 @pytest.mark.parametrize("algo", ["pbrs-ppo", "h-ppo"])
 def test_the_shaped_reward_reaches_gae(algo, tmp_path, monkeypatch):
-    """Alg. 2 l.6-7: GAE receives r' = r + lambda (gamma Phi(s') - Phi(s)) with Phi(s') = 0 after a
+    """Alg. 2 l.6-7: GAE receives r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s) with Phi(s') = 0 after a
     termination and the real final observation's Phi after a truncation; at a truncation it
     bootstraps V(real final observation), which on the Corridor differs from V(next first obs)."""
     RecordingAgent.made.clear()

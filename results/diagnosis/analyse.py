@@ -21,7 +21,7 @@ readings of the prior's effect over training:
           the H-variant shows would be the prior being taken away.
 
 One reading of the shaping's scale is printed under each study: from the audit trail of seed 0 of
-the study's first H-variant (committed in results/small), the mean |lambda (gamma Phi(s') - Phi(s))|
+the study's first H-variant (committed in results/small), the mean |lambda dPhi, dPhi = gamma Phi(s') - Phi(s)|
 over the audited steps against the mean |r| of the environment's own reward there.
 
 train.csv is not committed (it is large); the KL phases are written to <study>/kl.csv when the
