@@ -475,9 +475,9 @@ def _normalised(pairs: list[dict], thresholds: dict, by_group: dict, groups: dic
 TABLE3_COLS = ["task", "pair", "base_steps_median", "h_steps_median", "d_steps_pct", "base_final_mean",
                "h_final_mean", "d_final_pct", "base_stab", "h_stab", "d_stab_pct", "adj_p_steps", "adj_p_final",
                "adj_p_stab", "d_final_abs", "n_base", "n_h", "family_m"]
-TABLE3_HEAD = ["Task", "Pair", "Base steps80 med", "H steps80 med", "ΔSteps80 %", "Base final mean",
-               "H final mean", "ΔFinal %", "Base stab", "H stab", "ΔStab %", "Adj p steps", "Adj p final",
-               "Adj p stab", "ΔFinal abs", "n base", "n H", "Holm family (m)"]
+TABLE3_HEAD = ["Task", "Pair", "Base steps80 med", "H steps80 med", "ΔSteps80 %", "Final mean, base",
+               "Final mean, H", "ΔFinal %", "Stab, base", "Stab, H", "ΔStab %", "Holm p steps", "Holm p final",
+               "Holm p stab", "ΔFinal abs", "n base", "n H", "Holm family (m)"]
 DETAIL_COLS = ["family", "holm_m", "primary", "kind", "task", "paper_task", "domain", "base", "method", "n_base", "n_h",
                "n_paired", "n_base_steps", "n_h_steps", "n_base_final", "n_h_final",
                "base_steps_median", "base_steps_iqr", "h_steps_median", "h_steps_iqr", "base_steps_mean", "base_steps_se",
@@ -497,7 +497,7 @@ TESTS_HEAD = ["Family", "Task", "Pair", "n base", "n H", "n paired", "p Welch st
               "p Wilcoxon steps", "adj p Wilcoxon steps", "p Welch final", "adj p final", "p Wilcoxon final",
               "adj p Wilcoxon final", "p perm stab", "adj p stab"]
 ABLATION_HEAD = ["Task", "Pair", "Variant", "Method", "n", "Steps80 med", "ΔSteps80 %", "Final mean", "ΔFinal %",
-                 "ΔFinal abs", "Stab", "ΔStab %", "Adj p steps", "Adj p final", "Adj p stab", "Holm family (m)"]
+                 "ΔFinal abs", "Stab", "ΔStab %", "Holm p steps", "Holm p final", "Holm p stab", "Holm family (m)"]
 
 
 VS_PAPER_COLS = ["task", "pair", "n_base", "n_h"] + [f"{k}{x}" for k in ("d_steps_pct", "d_final_pct", "d_stab_pct")
@@ -540,7 +540,7 @@ def _table3_rows(comps: Iterable[dict]) -> list[dict]:
 
 
 def _pct_digits(cols: Sequence[str]) -> dict[str, int]:
-    return {c: (3 if c.startswith(("Adj p", "adj p", "p ", "Base stab", "H stab", "Stab")) else
+    return {c: (3 if c.startswith(("Adj p", "adj p", "Holm p", "p ", "Stab")) else
                 2 if "final" in c.lower() else 1) for c in cols}
 
 
@@ -692,7 +692,7 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
         sig_tasks = sorted({c["paper_task"] for c in primary if c.get(adj, 1.0) < SIGNIFICANCE and improved(c, key)})
         lo, hi = cis.get(key, (float("nan"), float("nan")))
         t2.append({"Metric": name, "Value": float(np.median(vals)) if len(vals) else float("nan"),
-                   "95% CI lower": lo, "95% CI upper": hi, "Unit": "%", "Pairs": len(vals),
+                   "CI low (95%)": lo, "CI high (95%)": hi, "Unit": "%", "Pairs": len(vals),
                    "Tasks significant (primary pair, adj p < 0.05)": f"{len(sig_tasks)}/{len({c['paper_task'] for c in primary})}"})
     m_primary = sum(fam_info[n]["m"] for n in ("primary", "all pairs") if n in fam_info)
     md_parts.append(save_table(
@@ -777,8 +777,8 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
                 v = by_method[(c["task"], m, c["base"])]
                 row.update({"n": v["n_h"], "Steps80 med": v["h_steps_median"] / 1000, "ΔSteps80 %": v["d_steps_pct"],
                             "Final mean": v["h_final_mean"], "ΔFinal %": v["d_final_pct"], "ΔFinal abs": v["d_final_abs"],
-                            "Stab": v["h_stab"], "ΔStab %": v["d_stab_pct"], "Adj p steps": v["adj_p_steps"],
-                            "Adj p final": v["adj_p_final"], "Adj p stab": v["adj_p_stab"],
+                            "Stab": v["h_stab"], "ΔStab %": v["d_stab_pct"], "Holm p steps": v["adj_p_steps"],
+                            "Holm p final": v["adj_p_final"], "Holm p stab": v["adj_p_stab"],
                             "Holm family (m)": f"{v['family']} ({v['holm_m']})"})
             else:
                 row["Method"] = "not run"
@@ -805,11 +805,11 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
                  "Δrobust final %": float("nan") if c["small_scale"] else
                  pct_change(c["base_final_mean"], c["h_final_mean"], lower_is_better=False),
                  "Δrobust final abs": c["d_final_abs"],
-                 "Adj p steps": c["adj_p_steps"], "Adj p final": c["adj_p_final"]} for c in stress]
+                 "Holm p steps": c["adj_p_steps"], "Holm p final": c["adj_p_final"]} for c in stress]
         md_parts.append(save_table("table_robustness", rows, list(rows[0]),
                                    "Robustness (Sec. VIII-A): Δrobust = (corrupt - clean)/|clean| x 100%; "
                                    f"for steps a positive value means slower; {_families_text(fam_info, ['stress'])}",
-                                   digits={"Adj p steps": 3, "Adj p final": 3}))
+                                   digits={"Holm p steps": 3, "Holm p final": 3}))
 
     # ---- robust aggregates (rliable's method) ----------------------------------------------
     norm = _normalised(pairs, thresholds, by_group, groups)
@@ -820,11 +820,11 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
         for side, label in (("base", "base algorithms"), ("h", "H-variants")):
             scores = [norm["final"][side][k] for k in strata]
             v, lo, hi = st.stratified_bootstrap_iqm(scores, n_resamples=n_boot)
-            rows.append({"Statistic": f"IQM of normalised final score, {label}", "Value": v, "95% CI lower": lo,
-                         "95% CI upper": hi, "Runs": sum(len(s) for s in scores), "Strata": len(scores)})
+            rows.append({"Statistic": f"IQM of normalised final score, {label}", "Value": v, "CI low (95%)": lo,
+                         "CI high (95%)": hi, "Runs": sum(len(s) for s in scores), "Strata": len(scores)})
             v, lo, hi = st.optimality_gap_ci(scores, 1.0, n_resamples=n_boot)
             rows.append({"Statistic": f"Optimality gap (gamma = 1, the baseline plateau), {label}", "Value": v,
-                         "95% CI lower": lo, "95% CI upper": hi, "Runs": sum(len(s) for s in scores),
+                         "CI low (95%)": lo, "CI high (95%)": hi, "Runs": sum(len(s) for s in scores),
                          "Strata": len(scores)})
         for key, label, lower in (("steps_to_80", "P(H needs fewer steps to 80%)", True),
                                   ("final_score", "P(H final > base final)", False)):
@@ -834,7 +834,7 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
                 xs.append([sign * r[key] for r in by_group[(c["task"], c["base"])]])
                 ys.append([sign * r[key] for r in by_group[(c["task"], c["method"])]])
             v, lo, hi = st.probability_of_improvement_ci(xs, ys, n_resamples=n_boot)
-            rows.append({"Statistic": f"{label}, mean over pairs", "Value": v, "95% CI lower": lo, "95% CI upper": hi,
+            rows.append({"Statistic": f"{label}, mean over pairs", "Value": v, "CI low (95%)": lo, "CI high (95%)": hi,
                          "Runs": sum(len(x) + len(y) for x, y in zip(xs, ys)), "Strata": len(xs)})
         md_parts.append(save_table(
             "robust_aggregates", rows, list(rows[0]),
@@ -842,7 +842,7 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
             "baseline (1 = the baseline's plateau); strata = (task, pair); 95% CIs from "
             f"{n_boot} stratified bootstrap resamples (runs resampled within each stratum, each method on its own)"
             + (f"; left out (baseline never improved): {', '.join(norm['left_out'])}" if norm["left_out"] else ""),
-            digits={"Value": 3, "95% CI lower": 3, "95% CI upper": 3}))
+            digits={"Value": 3, "CI low (95%)": 3, "CI high (95%)": 3}))
         # performance profiles and IQM sample-efficiency curves
         allv = np.concatenate([np.asarray(norm["final"][s][k], dtype=float) for s in ("base", "h") for k in strata])
         allv = allv[np.isfinite(allv)]

@@ -80,7 +80,7 @@ def test_tables_have_the_papers_columns(built):
     assert [r["Task"] for r in t3e] == ["CartPole-v1"]
     t2 = read_csv(out / "table2_aggregate.csv")
     assert [r["Metric"] for r in t2][0].startswith("Steps to 80%")
-    assert {"Value", "95% CI lower", "95% CI upper", "Unit"} <= set(t2[0])
+    assert {"Value", "CI low (95%)", "CI high (95%)", "Unit"} <= set(t2[0])
     for name in ("per_run", "comparisons", "table3_domains", "table_pbrs_ppo", "table_rnd_ppo", "table_ablation",
                  "table_robustness", "robust_aggregates", "overhead"):
         assert (out / f"{name}.csv").stat().st_size > 0

@@ -234,11 +234,11 @@ def test_aggregate_intervals_resample_runs_not_pair_estimates(tmp_path):
     res = report.build(tmp_path, n_boot=NB, figures=False)
     out = Path(res["out"])
     for r in read_csv(out / "table2_aggregate.csv"):
-        lo, v, hi = float(r["95% CI lower"]), float(r["Value"]), float(r["95% CI upper"])
+        lo, v, hi = float(r["CI low (95%)"]), float(r["Value"]), float(r["CI high (95%)"])
         assert lo < v < hi, r["Metric"]
     agg = {r["Statistic"]: r for r in read_csv(out / "robust_aggregates.csv")}
     poi = agg["P(H final > base final), mean over pairs"]
-    assert float(poi["95% CI lower"]) < float(poi["Value"]) < float(poi["95% CI upper"])
+    assert float(poi["CI low (95%)"]) < float(poi["Value"]) < float(poi["CI high (95%)"])
     assert poi["Strata"] == "3" and poi["Runs"] == "60"
     curves = read_csv(out / "iqm_curves.csv")
     assert len(curves) == report.CURVE_POINTS and float(curves[-1]["h_lo"]) < float(curves[-1]["h"])
