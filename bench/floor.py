@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """The compute floor of each benchmark case, and how far our training (and SB3's) is above it (issue 19).
 
-    python bench/floor.py                               # the four cases below, 3 rounds each
+    python bench/floor.py                               # the six cases below, 3 rounds each
     python bench/floor.py --cases ppo-CartPole --rounds 5
     python bench/floor.py --smoke                       # tiny budgets: checks that the script starts
 
@@ -53,6 +53,8 @@ CASES = {
     "dqn-CartPole": ("dqn", "CartPole-v1", 8_000, 400, ["--learning-starts", "1000"]),
     "sac-Pendulum": ("sac", "Pendulum-v1", 2_500, 300, ["--learning-starts", "500"]),
     "ppo-DoorKey": ("ppo", "MiniGrid-DoorKey-5x5", 2 * 2048, 256, []),
+    "a2c-CartPole": ("a2c", "CartPole-v1", 16_000, 400, []),
+    "a2c-DoorKey": ("a2c", "MiniGrid-DoorKey-5x5", 8_000, 400, []),
 }
 SMOKE_EXTRA = {"dqn": ["--learning-starts", "100"], "sac": ["--learning-starts", "100"],
                "ppo": ["--num-envs", "4", "--steps-per-update", "128"]}
