@@ -87,7 +87,10 @@ SMALL_TASKS = {
     # and reached 0.96 at 570k. So its pair gets 1M steps, a margin for slower seeds.
     "MiniGrid-DoorKey-5x5": {"budget": 150_000, "episodes": 20, "pairs": (("ppo", "h-ppo"), ("a2c", "h-a2c")),
                              "also": ("pbrs-ppo",), "hp_only": ("h-ppo",), "budgets": {"a2c": 1_000_000}},
-    "Sokoban-7x7": {"budget": 300_000, "episodes": 20, "pairs": (("a2c", "h-a2c"), ("ppo", "h-ppo")),
+    # Sokoban: at 300k steps PPO, A2C and H-PPO (seed 0 each, results/diagnosis/sokoban-300k) never
+    # left the no-box return of -6 in greedy evaluation. PPO run to 2M (results/diagnosis/
+    # sokoban-budget) first rose at 350k and levelled off after ~1.35M, so the task gets 2M steps.
+    "Sokoban-7x7": {"budget": 2_000_000, "episodes": 20, "pairs": (("a2c", "h-a2c"), ("ppo", "h-ppo")),
                     "also": ("pbrs-ppo",), "hp_only": ("h-ppo",)},
     "LunarLander-v2": {"budget": 500_000, "episodes": 10, "pairs": (("ppo", "h-ppo"),),
                        "also": ("pbrs-ppo", "rnd-ppo"), "hp_only": ()},

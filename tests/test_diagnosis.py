@@ -122,3 +122,25 @@ def test_the_readme_quotes_the_doorkey_a2c_budget_probe():
     text = (f"scored 0 up to {first - 30000} steps, then {after[first]:.2f} at {first} and "
             f"{after[first + 30000]:.2f} at {first + 30000}")
     assert text in _readme(), text
+
+
+def _evals(*parts):
+    import csv
+    path = ROOT.joinpath("results", "diagnosis", *parts, "evals.csv")
+    rows = list(csv.DictReader(path.open()))
+    return np.array([int(r["step"]) for r in rows]), np.array([float(r["return_mean"]) for r in rows])
+
+
+def test_the_readme_quotes_the_sokoban_budget_probes():
+    """The runs that set Sokoban-7x7's budget (protocol/grid.py SMALL_TASKS): flat at 300k, PPO to 2M."""
+    lows, highs = zip(*[(v.min(), v.max()) for _, v in
+                        (_evals("sokoban-300k", "Sokoban-7x7", m, "seed0") for m in ("ppo", "a2c", "h-ppo"))])
+    readme = _readme()
+    assert f"evaluated between {min(lows):.2f} and {max(highs):.2f} at every" in readme
+    steps, v = _evals("sokoban-budget", "Sokoban-7x7", "ppo", "seed0")
+    held = next(int(s) for i, s in enumerate(steps) if (v[i:] > -5.5).all())
+    assert f"stayed above -5.5 from {held} steps on" in readme
+    means = [v[(steps >= a) & (steps <= b)].mean() for a, b in
+             ((1_000_000, 1_300_000), (1_350_000, 1_650_000), (1_700_000, 2_000_000))]
+    assert (f"was {means[0]:.2f} over 1.0-1.3M steps, {means[1]:.2f} over 1.35-1.65M and "
+            f"{means[2]:.2f} over 1.7-2.0M") in readme
