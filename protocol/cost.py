@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import statistics
 from pathlib import Path
 
 SPEEDS = Path(__file__).resolve().parent / "speeds.json"
@@ -54,6 +55,42 @@ def estimate(jobs, tasks: dict, speeds: dict | None = None) -> list[tuple[object
         budget, every, episodes = job_settings(j, tasks[j.task])
         out.append((j, run_cpu_seconds(speeds.get(f"{j.task}|{j.algo}"), budget, every, episodes)))
     return out
+
+
+def finished_cpu_seconds(folder: Path) -> tuple[float, int] | None:
+    """(CPU seconds, agent steps) of the finished run in ``folder`` from its summary.json, or None."""
+    try:
+        summary = json.loads((Path(folder) / "summary.json").read_text())
+        cpu, steps = float(summary["cpu_s"]), int(summary["budget_used"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return (cpu, steps) if summary.get("status", "finished") == "finished" and steps > 0 else None
+
+
+def measured_rates(done: dict) -> dict[tuple[str, str], tuple[float, int]]:
+    """(task, method) -> (median CPU seconds per agent step, evaluations included, over the finished
+    runs; how many runs) from ``done``: job -> (CPU seconds, steps) of its finished run.  A grid's
+    own finished runs price its remaining ones better than the short runs of speeds.json (no start-up
+    share, the run's own evaluation schedule and the machine it ran on)."""
+    per: dict[tuple[str, str], list[float]] = {}
+    for job, (cpu, steps) in done.items():
+        per.setdefault((job.task, job.method), []).append(cpu / steps)
+    return {k: (statistics.median(v), len(v)) for k, v in per.items()}
+
+
+def remaining_lines(done: dict, todo_estimates, cores=(2, 16, 64, 256)) -> list[str]:
+    """What a resumed grid has done and has left: measured CPU-hours of the finished runs (``done``:
+    job -> (CPU seconds, steps), or None where the summary records no CPU time), the estimate for
+    the rest, and the wall-clock of the rest on N cores."""
+    measured = [c[0] for c in done.values() if c is not None]
+    known = [c for _, c in todo_estimates if math.isfinite(c)]
+    left_h, longest_h = sum(known) / 3600, max(known, default=0.0) / 3600
+    lines = [f"finished: {len(done)} runs, {sum(measured) / 3600:,.1f} CPU-hours measured"
+             + (f" ({len(measured)} of them record it)" if len(measured) < len(done) else "")
+             + f"; to run: {len(todo_estimates)} runs, about {left_h:,.1f} CPU-hours"]
+    for n in cores:
+        lines.append(f"  the rest on {n:>3} cores: at least {max(left_h / n, longest_h):,.1f} h")
+    return lines
 
 
 def summary_lines(estimates, cores=(2, 16, 64, 256)) -> list[str]:

@@ -61,3 +61,30 @@ def test_sokoban_runs_two_million_steps_in_the_small_protocol():
     got = {j.method: (int(flag_values(j.flags)["total_steps"]), int(flag_values(j.flags)["eval_every"])) for j in jobs}
     assert set(got) >= {"ppo", "h-ppo", "a2c", "h-a2c", "pbrs-ppo", "h-ppo+hp-only"}
     assert set(got.values()) == {(2_000_000, 100_000)}
+
+
+def test_dry_run_prices_the_rest_of_a_resumed_grid_from_its_finished_runs(tmp_path, capsys, monkeypatch):
+    """A finished run shows its measured CPU time; the same method's other runs are priced at its
+    measured rate (CPU s per step x budget) instead of speeds.json; a summary without cpu_s (older
+    runs) is finished with its speeds.json estimate; the totals split finished from to-run."""
+    import json
+    from protocol.grid import flag_values, protocol_jobs
+    monkeypatch.setattr(cost, "load_speeds", lambda path=cost.SPEEDS: {
+        "CartPole-v1|dqn": {"train_cpu_s_per_step": 2e-3, "eval_cpu_s_per_episode": 0.1}})
+    jobs, _ = protocol_jobs("small", (0, 7, 13), (), ("dqn",), ("CartPole-v1",))
+    for job, summary in zip(jobs, ({"cpu_s": 720.0}, {})):
+        folder = job.folder(tmp_path)
+        folder.mkdir(parents=True)
+        args = {"algo": job.algo, "env": job.task, "seed": job.seed, "tag": job.tag, **flag_values(job.flags)}
+        (folder / "config.json").write_text(json.dumps({"args": args}))
+        (folder / "summary.json").write_text(json.dumps({"status": "finished", "budget_used": 50_000, **summary}))
+    assert grid_main(["--protocol", "small", "--env", "CartPole-v1", "--algo", "dqn", "--seeds", "0,7,13",
+                      "--out", str(tmp_path), "--dry-run"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    runs = {int(ln.split("--seed ")[1].split()[0]): ln.split("    # ")[1] for ln in out if "--algo dqn" in ln}
+    assert runs[0] == "finished, 0.20 CPU-h measured"
+    assert runs[7] == "finished, no cpu_s recorded (~0.03 CPU-h by speeds.json)"
+    assert runs[13] == "~0.20 CPU-h (rate of 1 finished run)"            # 720 s / 50k steps x 50k steps
+    assert any(ln.startswith("estimated CPU time: 0.4 CPU-hours for 3 runs") for ln in out)
+    assert ("finished: 2 runs, 0.2 CPU-hours measured (1 of them record it); to run: 1 runs, about 0.2 "
+            "CPU-hours") in out
