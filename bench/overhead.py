@@ -15,7 +15,7 @@ with the paper's networks (Sec. IV-A, IV-D): dqn and ppo on Pong-RAM, a2c on Sok
 on MiniGrid-DoorKey-8x8 (both with lookahead, CNN), sac on BipedalWalker-v3, and the rest of the paper's
 pairs (``--paper`` selects them all): dqn on the other four Atari-RAM tasks, ppo on Sokoban-10x10,
 a2c on DoorKey-8x8, ppo on CoinRun and LunarLander, sac on LunarLanderContinuous.  Same seed and
-budget; base and H-variant alternate A B A B; overhead = time(H) / time(base) - 1, median and range
+budget; base and H-variant alternate A B B A (each goes first in every other pair); overhead = time(H) / time(base) - 1, median and range
 over the pairs.  The goal (the paper's figure, Sec. IV-H; issue 19): <= 5 % on every paper pair.
 
 Besides the end-to-end ratio, the "hook %" column is the CPU time spent inside the two calls of the
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     names = list(PAPER_CASES) if a.paper else chosen_cases(p, a.cases, CASES)
     if a.smoke:
         a.pairs, names = 1, [c for c in names if c in SMOKE_CASES]
-    m = print_machine("HP/HR overhead: base vs H-variant, training wall-clock (alternating A B A B)")
+    m = print_machine("HP/HR overhead: base vs H-variant, training CPU time (pairs A B, B A, ...)")
     print("# seconds of CPU time of the process (time.process_time, robust to other jobs); wall-clock beside it")
     print(f"{'case':<19} {'lookahead':>9} {'steps':>7} {'base s':>7} {'H s':>7} {'overhead % CPU median [range]':>30}"
           f" {'overhead % wall median [range]':>31} {'hook % median [range]':>22}"
@@ -175,10 +175,15 @@ def main(argv: list[str] | None = None) -> int:
                 for algo_name in (algo, "h-" + algo):
                     run_ours(algo_name, env, 0, smoke_steps, SMOKE_EXTRA.get(algo, []), out)
             for pair in range(a.pairs):
-                b = run_ours(algo, env, 0, steps, extra, out)
-                HookClock.seconds = 0.0
-                h = run_ours("h-" + algo, env, 0, steps, extra + h_extra, out)
-                hook_t.append(HookClock.seconds)
+                # A B, then B A: the second run of a pair was measured up to ~9 % faster at equal
+                # work (bench/README.md), so each side goes first in every other pair
+                for side in (("base", "h") if pair % 2 == 0 else ("h", "base")):
+                    if side == "base":
+                        b = run_ours(algo, env, 0, steps, extra, out)
+                    else:
+                        HookClock.seconds = 0.0
+                        h = run_ours("h-" + algo, env, 0, steps, extra + h_extra, out)
+                        hook_t.append(HookClock.seconds)
                 same.append(b["summary"].get("final_score") == h["summary"].get("final_score"))
                 base_t.append(b["cpu_seconds"]); h_t.append(h["cpu_seconds"])
                 base_w.append(b["seconds"]); h_w.append(h["seconds"])
