@@ -144,3 +144,16 @@ def test_the_readme_quotes_the_sokoban_budget_probes():
              ((1_000_000, 1_300_000), (1_350_000, 1_650_000), (1_700_000, 2_000_000))]
     assert (f"was {means[0]:.2f} over 1.0-1.3M steps, {means[1]:.2f} over 1.35-1.65M and "
             f"{means[2]:.2f} over 1.7-2.0M") in readme
+
+
+def test_the_readme_quotes_the_sokoban_a2c_probe():
+    """A2C's seed 0 on Sokoban-7x7 run to 2M: flat at the no-box return (one evaluation above -5.5)."""
+    steps, v = _evals("sokoban-budget", "Sokoban-7x7", "a2c", "seed0")
+    above = steps[v > -5.5]
+    readme = " ".join(_readme().split())              # line breaks as spaces
+    assert len(above) == 1 and steps[-1] == 2_000_000
+    assert (f"{len(v) - 1} of its {len(v)} evaluations were at or below -5.5 (the other, "
+            f"{v[v > -5.5][0]:.2f}, at {above[0]} steps)") in readme
+    means = [v[(steps >= a) & (steps <= b)].mean() for a, b in
+             ((1_000_000, 1_300_000), (1_350_000, 1_650_000), (1_700_000, 2_000_000))]
+    assert f"its means were {means[0]:.2f}, {means[1]:.2f} and {means[2]:.2f}" in readme
