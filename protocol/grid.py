@@ -90,7 +90,10 @@ SMALL_TASKS = {
     # Sokoban: at 300k steps PPO, A2C and H-PPO (seed 0 each, results/diagnosis/sokoban-300k) never
     # left the no-box return of -6 in greedy evaluation. PPO run to 2M (results/diagnosis/
     # sokoban-budget) first rose at 350k and levelled off after ~1.35M, so the task gets 2M steps.
-    "Sokoban-7x7": {"budget": 2_000_000, "episodes": 20, "pairs": (("a2c", "h-a2c"), ("ppo", "h-ppo")),
+    # A2C and H-A2C run to 2M (same folder) stayed at -6: a base that never learns gives the steps
+    # endpoint no plateau to measure from, and the prior did not make A2C learn either, so the A2C
+    # pair is left out here (README "Results" says so).
+    "Sokoban-7x7": {"budget": 2_000_000, "episodes": 20, "pairs": (("ppo", "h-ppo"),),
                     "also": ("pbrs-ppo",), "hp_only": ("h-ppo",)},
     "LunarLander-v2": {"budget": 500_000, "episodes": 10, "pairs": (("ppo", "h-ppo"),),
                        "also": ("pbrs-ppo", "rnd-ppo"), "hp_only": ()},

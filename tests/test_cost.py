@@ -53,13 +53,14 @@ def test_a_pair_without_a_plateau_at_the_task_budget_gets_its_own_in_the_small_p
     assert got["ppo"] == got["h-ppo"] == got["pbrs-ppo"] == got["h-ppo+hp-only"] == (150_000, 7_500)
 
 
-def test_sokoban_runs_two_million_steps_in_the_small_protocol():
+def test_sokoban_runs_two_million_steps_and_no_a2c_pair_in_the_small_protocol():
     """Sokoban-7x7: flat at -6 (no box) for PPO, A2C and H-PPO at 300k; PPO learns from ~350k and
-    levels off after ~1.35M (results/diagnosis/sokoban-budget), so every Sokoban run gets 2M."""
+    levels off after ~1.35M (results/diagnosis/sokoban-budget), so every Sokoban run gets 2M. A2C
+    and H-A2C stay at -6 up to 2M, so that pair is left out."""
     from protocol.grid import flag_values, protocol_jobs
     jobs, _ = protocol_jobs("small", (0,), (), tasks=("Sokoban-7x7",))
     got = {j.method: (int(flag_values(j.flags)["total_steps"]), int(flag_values(j.flags)["eval_every"])) for j in jobs}
-    assert set(got) >= {"ppo", "h-ppo", "a2c", "h-a2c", "pbrs-ppo", "h-ppo+hp-only"}
+    assert set(got) == {"ppo", "h-ppo", "pbrs-ppo", "h-ppo+hp-only"}
     assert set(got.values()) == {(2_000_000, 100_000)}
 
 

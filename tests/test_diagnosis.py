@@ -157,3 +157,14 @@ def test_the_readme_quotes_the_sokoban_a2c_probe():
     means = [v[(steps >= a) & (steps <= b)].mean() for a, b in
              ((1_000_000, 1_300_000), (1_350_000, 1_650_000), (1_700_000, 2_000_000))]
     assert f"its means were {means[0]:.2f}, {means[1]:.2f} and {means[2]:.2f}" in readme
+
+
+def test_the_readme_quotes_the_sokoban_h_a2c_probe_that_left_the_a2c_pair_out():
+    """H-A2C's seed 0 on Sokoban-7x7 run to 2M: every evaluation at the no-box return (-6 to -5.75)."""
+    steps, v = _evals("sokoban-budget", "Sokoban-7x7", "h-a2c", "seed0")
+    readme = " ".join(_readme().split())
+    assert steps[-1] == 2_000_000 and (v <= -5.5).all()
+    assert f"all {len(v)} of its evaluations lay between {v.min():.2f} and {v.max():.2f}" in readme
+    means = [v[(steps >= a) & (steps <= b)].mean() for a, b in
+             ((1_000_000, 1_300_000), (1_350_000, 1_650_000), (1_700_000, 2_000_000))]
+    assert f"with means of {means[0]:.2f}, {means[1]:.2f} and {means[2]:.2f}" in readme
