@@ -4,7 +4,7 @@
         collect a T-step rollout (T = 5) from 8 envs:
             Alg. 2 l.4   sample a ~ pi'(.|s) = pi_theta(.|s) tilted by e^(beta_t HP)     (logits + beta_t HP)
             Alg. 2 l.5   s', r, terminated, truncated <- env.step(a)
-            Alg. 2 l.6   r' <- r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s); store (s, a, r', s', terminated)
+            Alg. 2 l.6   r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s); the rollout keeps (s, a, r', s', terminated)
         Alg. 2 l.7   returns G and advantages A' on r' (GAE, lambda_GAE = 0.95); a time limit is not
                      terminal: bootstrap from V(real final observation)
         HP memory    feed the TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated_t) - V(s_t)

@@ -14,7 +14,7 @@ the Input line as l.1 and comment lines unnumbered, as everywhere in this projec
     l.6       else:            a <- argmax_a [Q(s,a) + beta_t HP(s,a)]
     l.7       s', r, done <- env.step(a)
     l.8       r' <- r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s)              # potential-based shaping
-    l.9       store (s, a, r', s', done) in D;  s <- s'
+    l.9       the replay D receives (s, a, r', s', done); then s <- s'
               # TD update
     l.10      sample B from D;  y <- r' + gamma (1 - done) max_a' Qbar(s', a')
     l.11      theta <- theta - alpha grad (Q(s,a) - y)^2
@@ -266,7 +266,7 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
             r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
             keeper.audit.reward(global_step - N, reward, r_shaped, psi_s, info, terminated, truncated)   # Sec. III-D
 
-            # Alg. 1 l.9: store (s, a, r', s', terminated) in D; s <- s'
+            # Alg. 1 l.9: the replay D receives (s, a, r', s', terminated); then s <- s'
             extras = {}
             if use_hp:
                 extras = dict(reward=reward, phi_s=phi_s, phi_next=phi_next,

@@ -9,7 +9,7 @@ This file is Alg. 2 with PPO's update in place of A2C's (Schulman et al. 2017):
             Alg. 2 l.4   sample a ~ pi'(.|s) = pi_theta(.|s) tilted by e^(beta_t HP)   (logits + beta_t HP)
                          store log pi_theta(a|s) (not log pi': the loss is unchanged) and V(s)
             Alg. 2 l.5   s', r, terminated, truncated <- env.step(a)
-            Alg. 2 l.6   r' <- r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s); store (s, a, r', s', terminated)
+            Alg. 2 l.6   r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s); the rollout keeps (s, a, r', s', terminated)
         Alg. 2 l.7   advantages A' and returns G on r' by GAE(gamma, lambda_GAE); at a time limit the
                      episode is *not* terminal: bootstrap from V(real final observation)
         HP memory    feed the TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated_t) - V(s_t)

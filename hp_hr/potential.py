@@ -1,7 +1,7 @@
 """HR: the potential Phi(s) and potential-based shaping (paper Sec. III-B, Lemma 1 of Sec. III-C).
 
     Phi(s)  = sum_j alpha_j * psi_j(s),     psi_j(s) in [0, 1],  alpha on the simplex
-    r'_t    = r_t + lambda * dPhi_t,   dPhi_t = gamma * Phi(s_{t+1}) - Phi(s_t)
+    r'_t    = r_t + lambda * dPhi_t    with the potential's change  dPhi_t = gamma * Phi(next) - Phi(now)
 
 Three pieces live here:
 

@@ -350,7 +350,7 @@ def assign_families(comps: list[dict], family: str = "paper") -> None:
             c["family"] = c["kind"]
 
 
-ADJUSTED = {"p_welch_steps": "adj_p_steps", "p_welch_final": "adj_p_final", "p_perm_stab": "adj_p_stab",
+ADJUSTED = {"p_welch_steps": "holm_p_steps", "p_welch_final": "holm_p_final", "p_perm_stab": "holm_p_stab",
             "p_wilcoxon_steps": "adj_p_wilcoxon_steps", "p_wilcoxon_final": "adj_p_wilcoxon_final"}
 
 
@@ -473,8 +473,8 @@ def _normalised(pairs: list[dict], thresholds: dict, by_group: dict, groups: dic
 # --------------------------------------------------------------------------------------------
 
 TABLE3_COLS = ["task", "pair", "base_steps_median", "h_steps_median", "d_steps_pct", "base_final_mean",
-               "h_final_mean", "d_final_pct", "base_stab", "h_stab", "d_stab_pct", "adj_p_steps", "adj_p_final",
-               "adj_p_stab", "d_final_abs", "n_base", "n_h", "family_m"]
+               "h_final_mean", "d_final_pct", "base_stab", "h_stab", "d_stab_pct", "holm_p_steps", "holm_p_final",
+               "holm_p_stab", "d_final_abs", "n_base", "n_h", "family_m"]
 TABLE3_HEAD = ["Task", "Pair", "Base steps80 med", "H steps80 med", "ΔSteps80 %", "Final mean, base",
                "Final mean, H", "ΔFinal %", "Stab, base", "Stab, H", "ΔStab %", "Holm p steps", "Holm p final",
                "Holm p stab", "ΔFinal abs", "n base", "n H", "Holm family (m)"]
@@ -482,13 +482,13 @@ DETAIL_COLS = ["family", "holm_m", "primary", "kind", "task", "paper_task", "dom
                "n_paired", "n_base_steps", "n_h_steps", "n_base_final", "n_h_final",
                "base_steps_median", "base_steps_iqr", "h_steps_median", "h_steps_iqr", "base_steps_mean", "base_steps_se",
                "h_steps_mean", "h_steps_se", "d_steps_pct", "d_steps_abs", "d_steps_lo", "d_steps_hi", "g_steps",
-               "g_steps_lo", "g_steps_hi", "p_welch_steps", "p_wilcoxon_steps", "adj_p_steps", "adj_p_wilcoxon_steps",
+               "g_steps_lo", "g_steps_hi", "p_welch_steps", "p_wilcoxon_steps", "holm_p_steps", "adj_p_wilcoxon_steps",
                "paired_diff_steps_lo", "paired_diff_steps_hi", "p_improve_steps",
                "base_final_median", "base_final_iqr", "h_final_median", "h_final_iqr", "base_final_mean", "base_final_se",
                "h_final_mean", "h_final_se", "d_final_pct", "d_final_abs", "d_final_lo", "d_final_hi", "g_final",
-               "g_final_lo", "g_final_hi", "p_welch_final", "p_wilcoxon_final", "adj_p_final", "adj_p_wilcoxon_final",
+               "g_final_lo", "g_final_hi", "p_welch_final", "p_wilcoxon_final", "holm_p_final", "adj_p_wilcoxon_final",
                "paired_diff_final_lo", "paired_diff_final_hi", "p_improve_final",
-               "base_stab", "h_stab", "d_stab_pct", "d_stab_lo", "d_stab_hi", "p_perm_stab", "adj_p_stab",
+               "base_stab", "h_stab", "d_stab_pct", "d_stab_lo", "d_stab_hi", "p_perm_stab", "holm_p_stab",
                "return_range", "small_scale", "notes"]
 PER_RUN_COLS = ["task", "domain", "method", "algo", "tag", "seed", "steps_to_80", "crossed", "threshold",
                 "final_score", "budget", "budget_used", "early_stopped", "evaluations", "wall_s", "cpu_s", "gpu_hours",
@@ -514,9 +514,9 @@ def vs_paper_rows(pairs: Iterable[dict]) -> list[dict]:
         what, deltas, paper_p = paper_figure(c["task"], c["pair"], c["domain"])
         row = {"task": c["task"], "pair": c["pair"], "n_base": c["n_base"], "n_h": c["n_h"], "paper_figure": what,
                "Task": c["task"], "Pair": c["pair"], "n": f"{c['n_base']}/{c['n_h']}", "paper's figure": what}
-        for k, (key, adj, lo, hi) in enumerate((("d_steps_pct", "adj_p_steps", "d_steps_lo", "d_steps_hi"),
-                                                ("d_final_pct", "adj_p_final", "d_final_lo", "d_final_hi"),
-                                                ("d_stab_pct", "adj_p_stab", "d_stab_lo", "d_stab_hi"))):
+        for k, (key, adj, lo, hi) in enumerate((("d_steps_pct", "holm_p_steps", "d_steps_lo", "d_steps_hi"),
+                                                ("d_final_pct", "holm_p_final", "d_final_lo", "d_final_hi"),
+                                                ("d_stab_pct", "holm_p_stab", "d_stab_lo", "d_stab_hi"))):
             row.update({key: c[key], f"{key}_lo": c[lo], f"{key}_hi": c[hi], f"{key}_adj_p": c[adj],
                         f"{key}_paper": deltas[k]})
             sp = " " * k
@@ -688,7 +688,7 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
     for key, name in (("d_steps_pct", "Steps to 80% reduction (median)"), ("d_final_pct", "Final score improvement (median)"),
                       ("d_stab_pct", "Stability reduction (median)")):
         vals = _finite([c[key] for c in pairs])
-        adj = {"d_steps_pct": "adj_p_steps", "d_final_pct": "adj_p_final", "d_stab_pct": "adj_p_stab"}[key]
+        adj = {"d_steps_pct": "holm_p_steps", "d_final_pct": "holm_p_final", "d_stab_pct": "holm_p_stab"}[key]
         sig_tasks = sorted({c["paper_task"] for c in primary if c.get(adj, 1.0) < SIGNIFICANCE and improved(c, key)})
         lo, hi = cis.get(key, (float("nan"), float("nan")))
         t2.append({"Metric": name, "Value": float(np.median(vals)) if len(vals) else float("nan"),
@@ -744,11 +744,11 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
     for name in sorted(fam_info):
         rows = [{"Family": name, "Task": c["task"], "Pair": f"{c['base']}→{c['method']}", "n base": c["n_base"],
                  "n H": c["n_h"], "n paired": c["n_paired"], "p Welch steps": c["p_welch_steps"],
-                 "adj p steps": c["adj_p_steps"], "p Wilcoxon steps": c["p_wilcoxon_steps"],
+                 "adj p steps": c["holm_p_steps"], "p Wilcoxon steps": c["p_wilcoxon_steps"],
                  "adj p Wilcoxon steps": c["adj_p_wilcoxon_steps"], "p Welch final": c["p_welch_final"],
-                 "adj p final": c["adj_p_final"], "p Wilcoxon final": c["p_wilcoxon_final"],
+                 "adj p final": c["holm_p_final"], "p Wilcoxon final": c["p_wilcoxon_final"],
                  "adj p Wilcoxon final": c["adj_p_wilcoxon_final"], "p perm stab": c["p_perm_stab"],
-                 "adj p stab": c["adj_p_stab"]} for c in comps if c["family"] == name]
+                 "adj p stab": c["holm_p_stab"]} for c in comps if c["family"] == name]
         test_rows += rows
         note = wilcoxon_floor_note(name, fam_info[name])
         test_md.append(f"#### {family_caption(name, fam_info[name])}\n\n" + (f"Note: {note}.\n\n" if note else "")
@@ -777,8 +777,8 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
                 v = by_method[(c["task"], m, c["base"])]
                 row.update({"n": v["n_h"], "Steps80 med": v["h_steps_median"] / 1000, "ΔSteps80 %": v["d_steps_pct"],
                             "Final mean": v["h_final_mean"], "ΔFinal %": v["d_final_pct"], "ΔFinal abs": v["d_final_abs"],
-                            "Stab": v["h_stab"], "ΔStab %": v["d_stab_pct"], "Holm p steps": v["adj_p_steps"],
-                            "Holm p final": v["adj_p_final"], "Holm p stab": v["adj_p_stab"],
+                            "Stab": v["h_stab"], "ΔStab %": v["d_stab_pct"], "Holm p steps": v["holm_p_steps"],
+                            "Holm p final": v["holm_p_final"], "Holm p stab": v["holm_p_stab"],
                             "Holm family (m)": f"{v['family']} ({v['holm_m']})"})
             else:
                 row["Method"] = "not run"
@@ -805,7 +805,7 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
                  "Δrobust final %": float("nan") if c["small_scale"] else
                  pct_change(c["base_final_mean"], c["h_final_mean"], lower_is_better=False),
                  "Δrobust final abs": c["d_final_abs"],
-                 "Holm p steps": c["adj_p_steps"], "Holm p final": c["adj_p_final"]} for c in stress]
+                 "Holm p steps": c["holm_p_steps"], "Holm p final": c["holm_p_final"]} for c in stress]
         md_parts.append(save_table("table_robustness", rows, list(rows[0]),
                                    "Robustness (Sec. VIII-A): Δrobust = (corrupt - clean)/|clean| x 100%; "
                                    f"for steps a positive value means slower; {_families_text(fam_info, ['stress'])}",
@@ -965,8 +965,8 @@ def make_figures(out: Path, groups, thresholds, comps: list[dict], n_boot: int,
             title = f"{task}"
             for c in comps:
                 if c["task"] == task and c["base"] == base and c["kind"] == "pair":
-                    title = (f"{task}: {c['pair']}  Δsteps {_pct_text(c['d_steps_pct'], c['adj_p_steps'])}, "
-                             f"Δfinal {_pct_text(c['d_final_pct'], c['adj_p_final'])}"
+                    title = (f"{task}: {c['pair']}  Δsteps {_pct_text(c['d_steps_pct'], c['holm_p_steps'])}, "
+                             f"Δfinal {_pct_text(c['d_final_pct'], c['holm_p_final'])}"
                              + (f" (abs {c['d_final_abs']:+.3g})" if not math.isfinite(c["d_final_pct"]) else ""))
             ax.set_title(title, fontsize=8)
             ax.set_xlabel("agent steps")
@@ -1000,7 +1000,7 @@ def make_figures(out: Path, groups, thresholds, comps: list[dict], n_boot: int,
             if not math.isfinite(v):
                 ax.text(0, yi, " n/a", va="center", fontsize=8, color="dimgrey")
                 continue
-            s = st.stars(c["adj_p_steps"])
+            s = st.stars(c["holm_p_steps"])
             if s:
                 ax.text(np.nanmax([v, h, 0.0]), yi, " " + s, va="center", fontsize=10)
         ax.axvline(0, color="black", lw=0.8)
@@ -1027,7 +1027,7 @@ def make_figures(out: Path, groups, thresholds, comps: list[dict], n_boot: int,
                 if c["task"] == task and c["method"].startswith(h + "+") and a and a[0] == axis:
                     finals = [r.returns[-ep.FINAL_EVALS:].mean() for r in groups[(task, c["method"])]]
                     lo_, hi_ = st.mean_ci(finals) if len(finals) > 1 else (np.nan, np.nan)
-                    pts.append((a[1], float(np.mean(finals)), lo_, hi_, st.stars(c["adj_p_final"])))
+                    pts.append((a[1], float(np.mean(finals)), lo_, hi_, st.stars(c["holm_p_final"])))
             if not pts:
                 ax.set_visible(False)
                 continue

@@ -103,11 +103,11 @@ def test_numbers_make_sense(built):
         # the H-variants were generated to learn twice as fast: fewer steps, a positive reduction
         assert c["d_steps_pct"] > 20 and c["d_steps_lo"] <= c["d_steps_pct"] <= c["d_steps_hi"]
         assert c["g_steps"] < 0                             # g is H minus base: fewer steps
-        assert 0 <= c["adj_p_steps"] <= 1 and c["adj_p_steps"] >= c["p_welch_steps"]
+        assert 0 <= c["holm_p_steps"] <= 1 and c["holm_p_steps"] >= c["p_welch_steps"]
         assert c["n_paired"] == 5
     # Holm within the primary family: adjusted >= raw, monotone in raw order
     ps = sorted((c[k], c[a]) for c in prim if c["primary"]
-                for k, a in (("p_welch_steps", "adj_p_steps"), ("p_welch_final", "adj_p_final")))
+                for k, a in (("p_welch_steps", "holm_p_steps"), ("p_welch_final", "holm_p_final")))
     assert all(a1 <= a2 + 1e-12 for (_, a1), (_, a2) in zip(ps, ps[1:]))
     per_run = read_csv(Path(res["out"]) / "per_run.csv")
     assert len(per_run) == 5 * 6 + 5 * 2 + 5 * 9

@@ -77,7 +77,7 @@ def test_nan_in_a_baseline_seed_near_the_end_leaves_that_row_out(tmp_path):
     assert all(r["crossed"] == "True" for r in h) and len(h) == 10   # not "never crossed" everywhere
     c = the_pair(res)
     assert c["n_base"] == 10 and c["n_base_final"] == 10 and np.isfinite(c["base_final_mean"])
-    assert 0 < c["d_steps_pct"] < 100 and c["adj_p_steps"] < 0.05
+    assert 0 < c["d_steps_pct"] < 100 and c["holm_p_steps"] < 0.05
 
 
 def test_nan_just_before_a_crossing_interpolates_over_the_gap(tmp_path):
