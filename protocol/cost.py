@@ -106,3 +106,33 @@ def summary_lines(estimates, cores=(2, 16, 64, 256)) -> list[str]:
     if missing:
         lines.append(f"  not measured (left out of the total; python bench/speeds.py measures them): {', '.join(missing)}")
     return lines
+
+
+def dry_run_lines(jobs, tasks: dict, out, entry, is_done) -> list[str]:
+    """What ``--dry-run`` prints: each job's command with its CPU cost, then the totals.
+
+    A job ``is_done`` in ``out`` shows its measured CPU time (or, for an older summary without
+    cpu_s, its speeds.json estimate); the other jobs of a (task, method) with finished runs are
+    priced at those runs' median rate, the rest by speeds.json; with finished runs the totals are
+    also split into finished and to-run."""
+    done = {j: finished_cpu_seconds(j.folder(out)) for j in jobs if is_done(j)}
+    rates = measured_rates({j: c for j, c in done.items() if c is not None})
+    lines, every, todo = [], [], []
+    for j, cpu_s in estimate(jobs, tasks):
+        if j in done:
+            est = (f"finished, {done[j][0] / 3600:.2f} CPU-h measured" if done[j] else
+                   f"finished, no cpu_s recorded (~{cpu_s / 3600:.2f} CPU-h by speeds.json)")
+            cpu_s = done[j][0] if done[j] else cpu_s
+        else:
+            rate = rates.get((j.task, j.method))
+            if rate is not None:
+                cpu_s = rate[0] * job_settings(j, tasks[j.task])[0]
+            todo.append((j, cpu_s))
+            est = "not measured" if cpu_s != cpu_s else f"~{cpu_s / 3600:.2f} CPU-h" + (
+                f" (rate of {rate[1]} finished run{'s' * (rate[1] != 1)})" if rate is not None else "")
+        every.append((j, cpu_s))
+        lines.append(" ".join(j.command(Path(out).resolve(), entry)) + f"    # {est}")
+    lines += summary_lines(every)
+    if done:
+        lines += remaining_lines(done, todo)
+    return lines

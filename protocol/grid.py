@@ -861,30 +861,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if ns.dry_run:                                   # the commands, each with its estimated CPU cost
         from protocol import cost
         known = _registry().all_tasks()
-        estimates = cost.estimate(jobs, {t: known[t] for t in {j.task for j in jobs}})
-        # runs already finished in --out: their measured CPU time, and their rate for the others
-        done = {j: cost.finished_cpu_seconds(j.folder(ns.out)) for j in jobs if done_status(j, ns.out)[0]}
-        rates = cost.measured_rates({j: c for j, c in done.items() if c is not None})
-        every, todo = [], []
-        for j, cpu_s in estimates:
-            if j in done:        # older runs' summaries have no cpu_s: their speeds.json estimate stands
-                est = (f"finished, {done[j][0] / 3600:.2f} CPU-h measured" if done[j] else
-                       f"finished, no cpu_s recorded (~{cpu_s / 3600:.2f} CPU-h by speeds.json)")
-                cpu_s = done[j][0] if done[j] else cpu_s
-            else:
-                rate = rates.get((j.task, j.method))
-                if rate is not None:
-                    cpu_s = rate[0] * cost.job_settings(j, known[j.task])[0]
-                todo.append((j, cpu_s))
-                est = "not measured" if cpu_s != cpu_s else f"~{cpu_s / 3600:.2f} CPU-h" + (
-                    f" (rate of {rate[1]} finished run{'s' * (rate[1] != 1)})" if rate is not None else "")
-            every.append((j, cpu_s))
-            print(" ".join(j.command(Path(ns.out).resolve(), ns.entry)) + f"    # {est}")
-        for line in cost.summary_lines(every):
+        for line in cost.dry_run_lines(jobs, {t: known[t] for t in {j.task for j in jobs}}, ns.out, ns.entry,
+                                       lambda j: done_status(j, ns.out)[0]):
             print(line)
-        if done:
-            for line in cost.remaining_lines(done, todo):
-                print(line)
         return 0
     info = {"protocol": ns.protocol or "custom", "seeds": sorted({j.seed for j in jobs}),
             "ablations": ablations, "passthrough": list(passthrough), "notes": notes}
