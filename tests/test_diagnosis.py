@@ -48,6 +48,32 @@ def test_a_study_takes_each_method_from_the_first_folder_that_has_it(analyse, tm
     assert analyse.method_folder(b, "T", "ppo") == b / "T" / "ppo"
 
 
+def test_the_subgoal_push_reads_the_decisions_that_reached_a_subgoal(analyse, tmp_path, monkeypatch):
+    import json
+    from types import SimpleNamespace
+    run = tmp_path / "T" / "h-x" / "seed0"
+    run.mkdir(parents=True)
+    recs = [{"kind": "header"},
+            {"kind": "decision", "step": 8, "p_base": 0.2, "p_prior": 0.3},      # reaches the key
+            {"kind": "reward", "step": 8, "increments": {"has_key": 0.165, "progress": 0.01}},
+            {"kind": "decision", "step": 88, "p_base": 0.5, "p_prior": 0.4},     # progress only
+            {"kind": "reward", "step": 88, "increments": {"has_key": 0.0, "progress": 0.02}},
+            {"kind": "decision", "step": 168, "p_base": 0.1, "p_prior": 0.1},    # no reward record
+            {"kind": "decision", "step": 248, "p_base": 0.4, "p_prior": 0.4},    # loses the key
+            {"kind": "reward", "step": 248, "increments": {"has_key": -0.17, "progress": 0.0}}]
+    (run / "audit.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    monkeypatch.setattr(analyse, "HERE", tmp_path)
+    monkeypatch.setitem(analyse.STUDIES, "t", (tmp_path, "T", "x", ("h-x",)))
+    monkeypatch.setitem(analyse.SUBGOALS, "t", ("has_key",))
+    monkeypatch.setattr(analyse, "runs", lambda root, task, m: [SimpleNamespace(path=run, seed=0)] if m == "h-x" else [])
+    (tmp_path / "t").mkdir()
+    got = analyse.subgoal_push("t")
+    assert list(got) == ["h-x"] and got["h-x"][0] == 1
+    assert got["h-x"][1:] == pytest.approx((1.5, (0.8 + 1.0) / 2))    # the key pick-up; the other two
+    (run / "audit.jsonl").unlink()                      # the cache alone gives the same figures
+    assert analyse.subgoal_push("t")["h-x"] == pytest.approx(got["h-x"])
+
+
 def _readme() -> str:
     return re.sub(r"\s+", " ", (ROOT / "README.md").read_text())
 

@@ -53,7 +53,15 @@ STUDIES = {
                         ("h-ppo", "h-ppo+hp-only", "h-ppo+hr-only")),
     "pendulum-sac": (ROOT / "results" / "small", "Pendulum-v1", "sac", ("h-sac",)),
     "doorkey-a2c": (ROOT / "results" / "small", "MiniGrid-DoorKey-5x5", "a2c", ("h-a2c",)),
+    "doorkey-a2c-150k": (HERE / "doorkey-a2c-150k", "MiniGrid-DoorKey-5x5", "a2c",
+                         ("h-a2c", "h-a2c+hp-only", "h-a2c+hr-only")),
 }
+#: studies whose base never leaves its first evaluation, so that 80% of its own gain is no mark: they
+#: take the mark of the named study instead (here the 1M-step pair's, where A2C does learn)
+MARK_FROM = {"doorkey-a2c-150k": "doorkey-a2c"}
+#: studies whose audit trails are read for the prior's push on the acts that reach a subgoal: the
+#: predicates whose rise marks one (DoorKey: picking up the key, unlocking the door)
+SUBGOALS = {"doorkey-a2c-150k": ("has_key", "door_unlocked")}
 PHASES = ((0.0, 1 / 3), (1 / 3, 0.65), (0.65, 1.0 + 1e-9))
 #: train.csv's estimate of KL(pi' || pi_theta): the discrete learners' exact one, H-SAC's from its
 #: SIR pick over the K candidates (hp_hr/sir.py)
@@ -116,6 +124,50 @@ def kl_table(name: str, root, task: str, methods, write: bool = True) -> dict[tu
     return table
 
 
+def subgoal_push(name: str, write: bool = True) -> dict[str, tuple[int, float, float]]:
+    """method -> (audited decisions that reached a subgoal, their mean pi'(a|s) / pi(a|s), the same
+    ratio over every other audited decision), over all seeds, from the audit trails (each audited
+    decision is followed by its reward record, whose per-predicate increments say whether a
+    predicate in ``SUBGOALS[name]`` rose); cached in <study>/push.csv like kl.csv."""
+    root, task, _, methods = STUDIES[name]
+    cache = HERE / name / "push.csv"
+    per_seed: dict[tuple[str, int], list[float]] = {}
+    if cache.exists():
+        for r in csv.DictReader(cache.open()):
+            per_seed[(r["method"], int(r["seed"]))] = [float(r[k]) for k in ("n_event", "sum_event", "n_other", "sum_other")]
+    fresh = False
+    for m in methods:
+        for run in runs(root, task, m):
+            path = Path(run.path) / "audit.jsonl"
+            if not path.exists():
+                continue
+            rows = [json.loads(line) for line in path.open()]
+            decided = {r["step"]: r for r in rows if r.get("kind") == "decision"}
+            acc = [0.0, 0.0, 0.0, 0.0]
+            for r in rows:
+                d = decided.get(r["step"]) if r.get("kind") == "reward" else None
+                if d is None:
+                    continue
+                event = any(r["increments"].get(k, 0.0) > 0 for k in SUBGOALS[name])
+                acc[0 if event else 2] += 1
+                acc[1 if event else 3] += d["p_prior"] / d["p_base"]
+            if acc[0] + acc[2]:
+                per_seed[(m, run.seed)], fresh = acc, True
+    if fresh and write:
+        with cache.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["method", "seed", "n_event", "sum_event", "n_other", "sum_other"])
+            for (m, seed), v in sorted(per_seed.items()):
+                w.writerow([m, seed] + [f"{x:.10g}" for x in v])
+    out = {}
+    for m in methods:
+        tot = np.sum([v for (mm, _), v in per_seed.items() if mm == m], axis=0) if any(
+            mm == m for mm, _ in per_seed) else None
+        if tot is not None and tot[0] and tot[2]:
+            out[m] = (int(tot[0]), float(tot[1] / tot[0]), float(tot[3] / tot[2]))
+    return out
+
+
 def shaping_scale(roots, task: str, method: str) -> tuple[float, int] | None:
     """(mean |shaping term| / mean |env reward|, steps) over the audited steps of seed 0's run."""
     path = method_folder(roots, task, method) / "seed0" / "audit.jsonl"
@@ -151,6 +203,12 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
     if not base_runs:
         return None, []
     thr = ep.baseline_threshold(base_runs)
+    if name in MARK_FROM:
+        other = STUDIES[MARK_FROM[name]]
+        marked = runs(other[0], other[1], other[2])
+        if not marked:
+            return None, []
+        thr = ep.baseline_threshold(marked)
     kl = kl_table(name, root, task, methods, write)
 
     def crossing(rs):
@@ -191,9 +249,11 @@ def analyse(name: str) -> None:
     root, task, base, _ = STUDIES[name]
     thr, rows = summarise(name)
     if thr is None:
-        print(f"{name}: no finished {base} runs under {root}")
+        where = f" (or no base runs of {MARK_FROM[name]}, whose mark it takes)" if name in MARK_FROM else ""
+        print(f"{name}: no finished {base} runs under {root}{where}")
         return
-    print(f"{name}: {task}, base {base} ({rows[0]['n']} seeds); threshold {thr.value:.3f} "
+    source = f"the mark of {MARK_FROM[name]}" if name in MARK_FROM else "threshold"
+    print(f"{name}: {task}, base {base} ({rows[0]['n']} seeds); {source} {thr.value:.3f} "
           f"(s0 {thr.s0:.3f}, plateau {thr.plateau:.3f})")
     print(f"  {'method':16s} {'n':>2s} {'final mean ± sd':>18s} {'p':>6s} {'steps80 med':>11s} {'p':>6s} "
           f"{'held med':>9s} {'end>':>4s} {'early':>9s} {'p':>6s} {'anneal: 50-65% -> 85-100%':>26s}  "
@@ -207,6 +267,9 @@ def analyse(name: str) -> None:
               f"{r['steps80']:11.0f} {r['p_steps']:6.3f} {r['held']:9.0f} {r['ends_above']:4d} "
               f"{r['early']:9.3f} {r['p_early']:6.3f} "
               f"{r['before']:12.3f} -> {r['after']:9.3f}  {kl_text}")
+    for m, (n, at_event, elsewhere) in (subgoal_push(name).items() if name in SUBGOALS else ()):
+        print(f"  {m}: pi'(a|s) / pi(a|s) = {at_event:.3f} on the {n} audited decisions that reached a subgoal "
+              f"({', '.join(SUBGOALS[name])} rose), {elsewhere:.4f} on the others")
     h = STUDIES[name][3][0]
     scale = shaping_scale(root, task, h)
     if scale is not None:
