@@ -92,6 +92,8 @@ QUOTES = [
     ("cartpole-dqn", "h-dqn+hp-only", lambda r: f"(Welch p = {r['p_final']:.2f}"),
     ("cartpole-dqn", "h-dqn", lambda r: f"With the shaping on it ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
     ("doorkey-ppo", "h-ppo", lambda r: f"{r['kl'][0]:.4f} falling to {r['kl'][2]:.4f} on DoorKey"),
+    ("doorkey-a2c", "a2c", lambda r: f"A2C's {r['n']} seeds reach the pair's mark at a median of {r['steps80']:.0f} steps"),
+    ("doorkey-a2c", "a2c", lambda r: f"and {r['ends_above']} of them end above it"),
     ("lunarlander-ppo", "h-ppo", lambda r: f"holds it at a median of {r['held']:.0f} steps"),
     ("lunarlander-ppo", "ppo", lambda r: f"and PPO at {r['held']:.0f}"),
     ("lunarlander-ppo", "h-ppo", lambda r: f"{r['ends_above']} H-PPO seeds"),
