@@ -9,9 +9,9 @@ seeds, the steps to 80% of the base's gain (protocol/endpoints.py: first crossin
 budget where never crossed) as median, Welch's p against the base (scipy), the same mark read as
 "held" (the first evaluation from which every later one stays at or above it; the budget where
 none does; not an endpoint of the paper, a check on what a first crossing counts), the number of
-seeds that end above the mark, the mean evaluation of the first fifth of the budget (after the
-first evaluation, which every method of a seed shares) with Welch's p against the base, and two
-readings of the prior's effect over training:
+seeds that cross the mark at all ("hit"), the number that end above it, the mean evaluation of
+the first fifth of the budget (after the first evaluation, which every method of a seed shares)
+with Welch's p against the base, and two readings of the prior's effect over training:
 
   KL      the logged KL(pi' || pi_theta) of the rollouts (train.csv's kl_biased_vs_base; H-SAC's
           sir_kl, the KL of its SIR pick against a uniform one over the candidates), mean over
@@ -214,6 +214,9 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
     def crossing(rs):
         return np.array([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in rs])
 
+    def crossed(rs):
+        return int(sum(ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[1] for r in rs))
+
     b_final = np.array([ep.final_score(r.returns) for r in base_runs])
     b_steps = crossing(base_runs)
     b_early = np.array([window_mean(r, 1e-9, 0.20) for r in base_runs])
@@ -235,6 +238,7 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
             steps80=float(np.median(steps)),
             p_steps=float(stats.ttest_ind(steps, b_steps, equal_var=False).pvalue) if compared else float("nan"),
             held=float(np.median([steps_held(r, thr.value) for r in rs])),
+            crossed=crossed(rs),
             ends_above=int(sum(f >= thr.value for f in final)),
             early=float(np.mean(early)),
             p_early=float(stats.ttest_ind(early, b_early, equal_var=False).pvalue) if compared else float("nan"),
@@ -256,7 +260,7 @@ def analyse(name: str) -> None:
     print(f"{name}: {task}, base {base} ({rows[0]['n']} seeds); {source} {thr.value:.3f} "
           f"(s0 {thr.s0:.3f}, plateau {thr.plateau:.3f})")
     print(f"  {'method':16s} {'n':>2s} {'final mean ± sd':>18s} {'p':>6s} {'steps80 med':>11s} {'p':>6s} "
-          f"{'held med':>9s} {'end>':>4s} {'early':>9s} {'p':>6s} {'anneal: 50-65% -> 85-100%':>26s}  "
+          f"{'held med':>9s} {'hit':>3s} {'end>':>4s} {'early':>9s} {'p':>6s} {'anneal: 50-65% -> 85-100%':>26s}  "
           f"KL(pi'||pi) by phase (<1/3, <65%, anneal)")
     for r in rows:
         if not r["n"]:
@@ -264,7 +268,7 @@ def analyse(name: str) -> None:
             continue
         kl_text = " ".join(f"{v:.4f}" for v in r["kl"]) if r["kl"] else "-"
         print(f"  {r['method']:16s} {r['n']:2d} {r['final']:9.3f} ± {r['final_sd']:6.3f} {r['p_final']:6.3f} "
-              f"{r['steps80']:11.0f} {r['p_steps']:6.3f} {r['held']:9.0f} {r['ends_above']:4d} "
+              f"{r['steps80']:11.0f} {r['p_steps']:6.3f} {r['held']:9.0f} {r['crossed']:3d} {r['ends_above']:4d} "
               f"{r['early']:9.3f} {r['p_early']:6.3f} "
               f"{r['before']:12.3f} -> {r['after']:9.3f}  {kl_text}")
     for m, (n, at_event, elsewhere) in (subgoal_push(name).items() if name in SUBGOALS else ()):
