@@ -246,6 +246,12 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
             after=float(np.mean([window_mean(r, 0.85, 1.0) for r in rs])),
             kl=[float(v) for v in np.nanmean(phases, axis=0)] if len(phases) else None,
         )
+    # the ablations against the full H-variant (the study's first method): is either half enough?
+    full = next((r for r in rows if r["method"] == methods[0] and r["n"]), None)
+    for r in rows:
+        if full is not None and r["method"] in methods[1:] and r["n"]:
+            table = [[full["crossed"], full["n"] - full["crossed"]], [r["crossed"], r["n"] - r["crossed"]]]
+            r["p_hit_vs_full"] = float(stats.fisher_exact(table).pvalue)
     return thr, rows
 
 
@@ -271,6 +277,10 @@ def analyse(name: str) -> None:
               f"{r['steps80']:11.0f} {r['p_steps']:6.3f} {r['held']:9.0f} {r['crossed']:3d} {r['ends_above']:4d} "
               f"{r['early']:9.3f} {r['p_early']:6.3f} "
               f"{r['before']:12.3f} -> {r['after']:9.3f}  {kl_text}")
+    for r in rows:
+        if "p_hit_vs_full" in r:
+            print(f"  {r['method']}: {r['crossed']} of {r['n']} seeds cross the mark, against {rows[1]['crossed']} of "
+                  f"{rows[1]['n']} for {rows[1]['method']} (Fisher's exact p = {r['p_hit_vs_full']:.3f})")
     for m, (n, at_event, elsewhere) in (subgoal_push(name).items() if name in SUBGOALS else ()):
         print(f"  {m}: pi'(a|s) / pi(a|s) = {at_event:.3f} on the {n} audited decisions that reached a subgoal "
               f"({', '.join(SUBGOALS[name])} rose), {elsewhere:.4f} on the others")
