@@ -97,6 +97,15 @@ QUOTES = [
     ("doorkey-ppo", "h-ppo", lambda r: f"and H-PPO's {r['steps80']:.0f}: 11.0% sooner"),
     ("doorkey-ppo", "pbrs-ppo", lambda r: f"It ends at {r['final']:.3f} ± {r['final_sd']:.3f}"),
     ("doorkey-ppo", "ppo", lambda r: f"PPO at {r['final']:.3f} ± {r['final_sd']:.3f}"),
+    ("doorkey-a2c-150k", "h-a2c", lambda r: f"H-A2C: {r['crossed']} of {r['n']} seeds cross the mark by 150k, at a "
+                                            f"median of {r['steps80']:.0f} steps"),
+    ("doorkey-a2c-150k", "h-a2c+hr-only", lambda r: f"{r['crossed']} of {r['n']} cross it (Fisher's exact p = "
+                                                    f"{r['p_hit_vs_full']:.3f} against H-A2C), the first at "
+                                                    f"{r['earliest']:.0f} steps"),
+    ("doorkey-a2c-150k", "h-a2c+hp-only", lambda r: f"HP only (`h-a2c --lam 0`): {r['crossed']} of {r['n']}, with "
+                                                    f"every evaluation of every seed at 0 (p = {r['p_hit_vs_full']:.3f})"),
+    ("doorkey-a2c-150k", "h-a2c", lambda r: f"KL(pi' || pi_theta) is {r['kl'][0]:.4f} nats"),
+    ("doorkey-a2c-150k", "h-a2c", lambda r: f"H-A2C's at {r['earliest']:.0f})"),
     ("doorkey-a2c", "a2c", lambda r: f"A2C's {r['n']} seeds reach the pair's mark at a median of {r['steps80']:.0f} steps"),
     ("doorkey-a2c", "a2c", lambda r: f"and {r['ends_above']} of them end above it"),
     ("lunarlander-ppo", "h-ppo", lambda r: f"holds it at a median of {r['held']:.0f} steps"),
@@ -131,6 +140,32 @@ def test_the_readme_quotes_what_analyse_computes_from_the_committed_runs(analyse
     text = quote(row)
     assert text in _readme(), (f"README no longer says {text!r} ({study}, {method}): run "
                                f"python results/diagnosis/analyse.py {study} and update README 'Results'")
+
+
+def test_a2c_scores_0_at_every_evaluation_of_its_150k_doorkey_runs_as_the_readme_says(analyse):
+    roots, task, _, _ = analyse.STUDIES["doorkey-a2c-150k"]
+    rs = analyse.runs(roots, task, "a2c")
+    for m in ("a2c", "h-a2c+hp-only"):                   # README: 0 at every evaluation, both
+        got = analyse.runs(roots, task, m)
+        assert got and all(len(r.returns) == 21 and not r.returns.any() for r in got), m
+    text = f"its {'ten' if len(rs) == 10 else len(rs)} seeds' 150k runs score 0 at all 21 evaluations"
+    assert text in _readme(), f"README no longer says {text!r}"
+
+
+def test_the_quick_start_quotes_the_spread_of_h_a2c_s_final_scores(analyse):
+    from protocol import endpoints as ep
+    roots, task, _, _ = analyse.STUDIES["doorkey-a2c-150k"]
+    final = np.array([ep.final_score(r.returns) for r in analyse.runs(roots, task, "h-a2c")])
+    text = (f"H-A2C's final scores over the {len(final)} seeds run from {final.min():.2f} to {final.max():.2f} "
+            f"with a median of {np.median(final):.2f}").replace("the 10 seeds", "the ten seeds")
+    assert text in _readme(), f"README's quick start no longer says {text!r}"
+
+
+def test_the_readme_quotes_the_prior_s_push_on_the_subgoal_acts(analyse):
+    n, at_event, elsewhere = analyse.subgoal_push("doorkey-a2c-150k", write=False)["h-a2c"]
+    text = (f"{100 * (at_event - 1):.1f}% more likely: pi'(a|s) / pi(a|s) = {at_event:.3f} over the {n} audited "
+            f"decisions after which has_key or door_unlocked rose, and {elsewhere:.4f} over all the others")
+    assert text in _readme(), f"README no longer says {text!r}: python results/diagnosis/analyse.py doorkey-a2c-150k"
 
 
 @pytest.mark.parametrize("study,text", [("lunarlander-ppo", "0.0025 of |r| per audited step"),

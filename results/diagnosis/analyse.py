@@ -239,6 +239,7 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
             p_steps=float(stats.ttest_ind(steps, b_steps, equal_var=False).pvalue) if compared else float("nan"),
             held=float(np.median([steps_held(r, thr.value) for r in rs])),
             crossed=crossed(rs),
+            earliest=float(np.min(steps)) if crossed(rs) else float("nan"),   # the first seed to cross
             ends_above=int(sum(f >= thr.value for f in final)),
             early=float(np.mean(early)),
             p_early=float(stats.ttest_ind(early, b_early, equal_var=False).pvalue) if compared else float("nan"),
