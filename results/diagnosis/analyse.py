@@ -33,6 +33,7 @@ from __future__ import annotations
 import csv
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -195,6 +196,16 @@ def window_mean(run: ep.RunRecord, a: float, b: float) -> float:
     return float(np.mean(run.returns[sel])) if sel.any() else float("nan")
 
 
+def welch(a: np.ndarray, b: np.ndarray) -> float:
+    """Welch's p (scipy); nan where both samples are constant (e.g. every seed at 0). Where one of
+    them is, scipy's warning about its moments is silenced: a zero variance is exact there."""
+    if np.ptp(a) == 0 and np.ptp(b) == 0:
+        return float("nan")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
+
+
 def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[dict]]:
     """The study's threshold and one row per method (the base first) with every figure printed;
     ``write`` lets it refresh the study's kl.csv."""
@@ -234,15 +245,15 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
         phases = np.array([kl[(m, r.seed)] for r in rs if (m, r.seed) in kl])
         row.update(
             final=float(np.mean(final)), final_sd=float(np.std(final, ddof=1)) if len(final) > 1 else 0.0,
-            p_final=float(stats.ttest_ind(final, b_final, equal_var=False).pvalue) if compared else float("nan"),
+            p_final=welch(final, b_final) if compared else float("nan"),
             steps80=float(np.median(steps)),
-            p_steps=float(stats.ttest_ind(steps, b_steps, equal_var=False).pvalue) if compared else float("nan"),
+            p_steps=welch(steps, b_steps) if compared else float("nan"),
             held=float(np.median([steps_held(r, thr.value) for r in rs])),
             crossed=crossed(rs),
             earliest=float(np.min(steps)) if crossed(rs) else float("nan"),   # the first seed to cross
             ends_above=int(sum(f >= thr.value for f in final)),
             early=float(np.mean(early)),
-            p_early=float(stats.ttest_ind(early, b_early, equal_var=False).pvalue) if compared else float("nan"),
+            p_early=welch(early, b_early) if compared else float("nan"),
             before=float(np.mean([window_mean(r, 0.50, 0.65) for r in rs])),
             after=float(np.mean([window_mean(r, 0.85, 1.0) for r in rs])),
             kl=[float(v) for v in np.nanmean(phases, axis=0)] if len(phases) else None,
