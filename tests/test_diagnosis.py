@@ -144,11 +144,12 @@ def test_the_readme_quotes_what_analyse_computes_from_the_committed_runs(analyse
 
 def test_a2c_scores_0_at_every_evaluation_of_its_150k_doorkey_runs_as_the_readme_says(analyse):
     roots, task, _, _ = analyse.STUDIES["doorkey-a2c-150k"]
-    rs = analyse.runs(roots, task, "a2c")
+    seeds = {}
     for m in ("a2c", "h-a2c+hp-only"):                   # README: 0 at every evaluation, both
         got = analyse.runs(roots, task, m)
         assert got and all(len(r.returns) == 21 and not r.returns.any() for r in got), m
-    text = f"its {'ten' if len(rs) == 10 else len(rs)} seeds' 150k runs score 0 at all 21 evaluations"
+        seeds[m] = len(got)
+    text = f"its {'ten' if seeds['a2c'] == 10 else seeds['a2c']} seeds' 150k runs score 0 at all 21 evaluations"
     assert text in _readme(), f"README no longer says {text!r}"
 
 

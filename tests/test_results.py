@@ -155,11 +155,15 @@ def test_the_readme_results_table_is_the_committed_report_table():
         "README 'Results' differs from results/small/report/table_vs_paper.md: python tests/test_results.py --write")
 
 
+def quick_start_section(text: str) -> str:
+    return text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+
+
 def quick_start_claims(text: str) -> list[tuple[str, dict]]:
     """Each run.py line README's quick start shows, as (the line, what it states): algo, task, seed,
     final score, steps, seconds and the run folder below results/."""
     import re
-    section = text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+    section = quick_start_section(text)
     pattern = re.compile(r"^(\S+) on (\S+), seed (\d+): final score (\S+) after (\d+) steps \(([\d.]+) s\); "
                          r"run folder: \S*?(results/\S+)$")
     return [(m.group(0), dict(algo=m.group(1), task=m.group(2), seed=int(m.group(3)), score=m.group(4),
@@ -173,7 +177,7 @@ def test_the_quick_start_shows_what_its_committed_runs_printed():
     text = (ROOT / "README.md").read_text()
     claims = quick_start_claims(text)
     assert len(claims) >= 2, "README's quick start lost its base and H-variant output lines"
-    section = text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+    commands = " ".join(quick_start_section(text).split())
     for line, c in claims:
         folder = ROOT / c["folder"]
         assert (folder / "summary.json").exists(), f"quick start: {c['folder']} is not a committed run ({line})"
@@ -185,7 +189,7 @@ def test_the_quick_start_shows_what_its_committed_runs_printed():
         assert f"{summary['wall_s']:.1f}" == c["seconds"], line
         command = (f"python run.py --algo {c['algo']} --env {c['task']} --seed {c['seed']} "
                    f"--total-steps {c['steps']}")
-        assert command in " ".join(section.split()), f"quick start: no command {command!r} for {line}"
+        assert command in commands, f"quick start: no command {command!r} for {line}"
 
 
 if __name__ == "__main__":

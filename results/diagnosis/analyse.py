@@ -162,9 +162,11 @@ def subgoal_push(name: str, write: bool = True) -> dict[str, tuple[int, float, f
                 w.writerow([m, seed] + [f"{x:.10g}" for x in v])
     out = {}
     for m in methods:
-        tot = np.sum([v for (mm, _), v in per_seed.items() if mm == m], axis=0) if any(
-            mm == m for mm, _ in per_seed) else None
-        if tot is not None and tot[0] and tot[2]:
+        tot = np.zeros(4)
+        for (mm, _), v in per_seed.items():
+            if mm == m:
+                tot += v
+        if tot[0] and tot[2]:
             out[m] = (int(tot[0]), float(tot[1] / tot[0]), float(tot[3] / tot[2]))
     return out
 
@@ -223,13 +225,12 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
     kl = kl_table(name, root, task, methods, write)
 
     def crossing(rs):
-        return np.array([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in rs])
-
-    def crossed(rs):
-        return int(sum(ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[1] for r in rs))
+        """(steps to the mark per seed, the budget where never crossed; whether each seed crossed)"""
+        got = [ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget) for r in rs]
+        return np.array([g[0] for g in got]), np.array([g[1] for g in got], dtype=bool)
 
     b_final = np.array([ep.final_score(r.returns) for r in base_runs])
-    b_steps = crossing(base_runs)
+    b_steps, _ = crossing(base_runs)
     b_early = np.array([window_mean(r, 1e-9, 0.20) for r in base_runs])
     rows = []
     for m in (base, *methods):
@@ -239,7 +240,7 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
         if not rs:
             continue
         final = np.array([ep.final_score(r.returns) for r in rs])
-        steps = crossing(rs)
+        steps, hit = crossing(rs)
         early = np.array([window_mean(r, 1e-9, 0.20) for r in rs])
         compared = m != base and len(rs) > 1
         phases = np.array([kl[(m, r.seed)] for r in rs if (m, r.seed) in kl])
@@ -249,8 +250,8 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
             steps80=float(np.median(steps)),
             p_steps=welch(steps, b_steps) if compared else float("nan"),
             held=float(np.median([steps_held(r, thr.value) for r in rs])),
-            crossed=crossed(rs),
-            earliest=float(np.min(steps)) if crossed(rs) else float("nan"),   # the first seed to cross
+            crossed=int(hit.sum()),
+            earliest=float(steps[hit].min()) if hit.any() else float("nan"),   # the first seed to cross
             ends_above=int(sum(f >= thr.value for f in final)),
             early=float(np.mean(early)),
             p_early=welch(early, b_early) if compared else float("nan"),
@@ -291,8 +292,9 @@ def analyse(name: str) -> None:
               f"{r['before']:12.3f} -> {r['after']:9.3f}  {kl_text}")
     for r in rows:
         if "p_hit_vs_full" in r:
-            print(f"  {r['method']}: {r['crossed']} of {r['n']} seeds cross the mark, against {rows[1]['crossed']} of "
-                  f"{rows[1]['n']} for {rows[1]['method']} (Fisher's exact p = {r['p_hit_vs_full']:.3f})")
+            full = rows[1]                                   # the study's first method (summarise)
+            print(f"  {r['method']}: {r['crossed']} of {r['n']} seeds cross the mark, against {full['crossed']} of "
+                  f"{full['n']} for {full['method']} (Fisher's exact p = {r['p_hit_vs_full']:.3f})")
     for m, (n, at_event, elsewhere) in (subgoal_push(name).items() if name in SUBGOALS else ()):
         print(f"  {m}: pi'(a|s) / pi(a|s) = {at_event:.3f} on the {n} audited decisions that reached a subgoal "
               f"({', '.join(SUBGOALS[name])} rose), {elsewhere:.4f} on the others")
