@@ -15,14 +15,14 @@
 Line numbers of Alg. 2 count its Input line as l.1 and skip its comment line (README, "Deviations
 and readings": Alg. 1 / Alg. 2 line numbers).
 
-Hyperparameters of Sec. IV-D: 8 envs, T = 5, Adam lr 1e-3, gamma 0.99, GAE 0.95, value coef 0.5,
-entropy coef 0.01, grad clip 0.5.  Readings (README, "Deviations and readings"): one optimiser for
-the shared actor-critic network; beta_t annealed over the steps the whole rollouts cover, so it is
-exactly 0 at the last update; danda's A_hat is the memory's mean TD error of (s, a) (``--danda td``)
-or the policy's own soft advantage (``--danda soft``).  Sampling from pi' while the loss uses
-pi_theta makes the data slightly off-policy while beta_t > 0; the mean KL(pi' || pi_theta) is
-logged (``kl_biased_vs_base``) and vanishes as beta_t -> 0.  Continuous actions: a diagonal
-Gaussian; HP picks one of K candidates from pi_theta ∝ exp(beta_t HP) (hp_hr/sir.py).
+The hyperparameters are Sec. IV-D's; ``Args`` below gives each one with its default (8 envs of
+5-step rollouts, Adam).  Readings (README, "Deviations and readings"): one optimiser for the shared
+actor-critic network; beta_t annealed over the steps the whole rollouts cover, so it is exactly 0
+at the last update; danda's A_hat is the memory's mean TD error of (s, a) (``--danda td``) or the
+policy's own soft advantage (``--danda soft``).  Sampling from pi' while the loss uses pi_theta
+makes the data slightly off-policy while beta_t > 0; the mean KL(pi' || pi_theta) is logged
+(``kl_biased_vs_base``) and vanishes as beta_t -> 0.  Continuous actions: a diagonal Gaussian; HP
+picks one of K candidates from pi_theta ∝ exp(beta_t HP) (hp_hr/sir.py).
 
 Run-keeping (``runkeeper.Keeper``: run folder, evaluation, checkpoints at update ends and on
 SIGTERM/SIGINT, resumption, the non-finite guard, the audit trail of Sec. III-D) appears in the

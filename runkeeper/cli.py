@@ -98,7 +98,7 @@ HOOK_DEFAULTS = {name: (v.beta0, v.lam) for name, v in VARIANTS.items()}
 class CommonArgs:
     algo: str = arg("", "algorithm (see --help for the list)")
     env: str = arg("", "task: a paper task name, a small test task, or any gymnasium id")
-    seed: int = arg(0, "random seed (the paper's ten: 0,7,13,21,42,63,84,123,207,999)")
+    seed: int = arg(0, "random seed (the paper's ten, Sec. V-C, are runkeeper.seeding.PAPER_SEEDS)")
     total_steps: typing.Optional[int] = arg(None, "training budget in agent steps (default: the paper's budget for the task)")
     beta0: typing.Optional[float] = arg(None, "HP strength beta_0, annealed to 0 over the last 35%% (default 0.6 for H-variants, 0 otherwise)")
     lam: typing.Optional[float] = arg(None, "HR strength lambda (default 0.5 for H-variants and pbrs-ppo, 0 otherwise)")

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from protocol import report
+from protocol.grid import STRENGTH_GRID
 from runkeeper.cli import UsageError
 
 from test_endpoints import write_run
@@ -34,7 +35,7 @@ def make_runs(root: Path):
                       wall_s=(10.0 + 0.1 * s) * (1.05 if algo.startswith("h-") else 1.0))
         write_run(root, "CartPole-v1", "ppo", s, STEPS, curve(10, 400, 2, s), domain="classic")
         write_run(root, "CartPole-v1", "h-ppo", s, STEPS, curve(10, 450, 4, s + 100), domain="classic")
-        for b in (0.25, 0.5, 0.75, 1.0):
+        for b in STRENGTH_GRID:                   # the report reads the grid's own tags
             write_run(root, "CartPole-v1", "h-ppo", s, STEPS, curve(10, 400 + 50 * b, 2 + 2 * b, s + 7), tag=f"beta{b:g}",
                       domain="classic")
             write_run(root, "CartPole-v1", "h-ppo", s, STEPS, curve(10, 420, 3 + b, s + 9), tag=f"lam{b:g}",

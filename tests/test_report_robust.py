@@ -20,11 +20,12 @@ import pytest
 from protocol import endpoints as ep
 from protocol import report
 from runkeeper.cli import UsageError
+from runkeeper.seeding import PAPER_SEEDS
 
 from test_endpoints import write_run
 
 REPO = Path(__file__).resolve().parents[1]
-SEEDS10 = (0, 7, 13, 21, 42, 63, 84, 123, 207, 999)
+SEEDS10 = PAPER_SEEDS
 STEPS = np.arange(0, 101, 5) * 1000          # 21 evaluations, budget 100k
 NB = 200                                       # bootstrap resamples: enough to test, fast
 
