@@ -108,28 +108,69 @@ def summary_lines(estimates, cores=(2, 16, 64, 256)) -> list[str]:
     return lines
 
 
-def dry_run_lines(jobs, tasks: dict, out, entry, is_done) -> list[str]:
-    """What ``--dry-run`` prints: each job's command with its CPU cost, then the totals.
+def left_fraction(folder: Path, budget: int) -> float:
+    """The share of a run still to do: 1 for a run that starts from scratch, 1 - step / budget for an
+    interrupted run that continues from its checkpoint, with step its last evaluation's (evals.csv)."""
+    from runkeeper.checkpoint import CHECKPOINT_FILE
+    folder = Path(folder)
+    if not (folder / CHECKPOINT_FILE).is_file() or budget <= 0:
+        return 1.0
+    try:
+        rows = (folder / "evals.csv").read_text().split()
+        step = int(float(rows[-1].split(",")[0])) if len(rows) > 1 else 0
+    except (OSError, ValueError, IndexError):
+        return 1.0
+    return min(1.0, max(0.0, 1.0 - step / budget))
 
-    A job ``is_done`` in ``out`` shows its measured CPU time (or, for an older summary without
-    cpu_s, its speeds.json estimate); the other jobs of a (task, method) with finished runs are
-    priced at those runs' median rate, the rest by speeds.json; with finished runs the totals are
-    also split into finished and to-run."""
+
+def price(jobs, tasks: dict, out, is_done) -> tuple[dict, dict]:
+    """(done, priced).  ``done``: job -> (CPU seconds, steps) of its finished run, or None where its
+    summary records no CPU time.  ``priced``: job -> (CPU seconds still to run, how it was priced) for
+    the others: at the median rate of the (task, method)'s finished runs where it has any, else by
+    speeds.json, times the share a checkpointed run has left; NaN where neither knows the pair or
+    the task is not in ``tasks``."""
     done = {j: finished_cpu_seconds(j.folder(out)) for j in jobs if is_done(j)}
     rates = measured_rates({j: c for j, c in done.items() if c is not None})
+    priced = {}
+    for j in jobs:
+        if j in done or j in priced:
+            continue
+        if j.task not in tasks:
+            priced[j] = (math.nan, "")
+            continue
+        (_, cpu_s), = estimate([j], tasks)
+        budget = job_settings(j, tasks[j.task])[0]
+        how = []
+        rate = rates.get((j.task, j.method))
+        if rate is not None:
+            cpu_s = rate[0] * budget
+            how.append(f"rate of {rate[1]} finished run{'s' * (rate[1] != 1)}")
+        left = 1.0 if "--fresh" in j.flags else left_fraction(j.folder(out), budget)   # --fresh: from scratch
+        if left < 1:
+            cpu_s *= left
+            how.append(f"{1 - left:.0%} done")
+        priced[j] = (cpu_s, ", ".join(how))
+    return done, priced
+
+
+def dry_run_lines(jobs, tasks: dict, out, entry, is_done) -> list[str]:
+    """What ``--dry-run`` prints: each job's command with its CPU cost (``price``), then the totals.
+
+    A job ``is_done`` in ``out`` shows its measured CPU time (or, for an older summary without
+    cpu_s, its speeds.json estimate); with finished runs the totals are also split into finished
+    and to-run."""
+    done, priced = price(jobs, tasks, out, is_done)
+    by_speeds = dict(estimate(list(done), tasks))
     lines, every, todo = [], [], []
-    for j, cpu_s in estimate(jobs, tasks):
+    for j in jobs:
         if j in done:
-            est = (f"finished, {done[j][0] / 3600:.2f} CPU-h measured" if done[j] else
+            cpu_s = done[j][0] if done[j] else by_speeds[j]
+            est = (f"finished, {cpu_s / 3600:.2f} CPU-h measured" if done[j] else
                    f"finished, no cpu_s recorded (~{cpu_s / 3600:.2f} CPU-h by speeds.json)")
-            cpu_s = done[j][0] if done[j] else cpu_s
         else:
-            rate = rates.get((j.task, j.method))
-            if rate is not None:
-                cpu_s = rate[0] * job_settings(j, tasks[j.task])[0]
+            cpu_s, how = priced[j]
             todo.append((j, cpu_s))
-            est = "not measured" if cpu_s != cpu_s else f"~{cpu_s / 3600:.2f} CPU-h" + (
-                f" (rate of {rate[1]} finished run{'s' * (rate[1] != 1)})" if rate is not None else "")
+            est = "not measured" if cpu_s != cpu_s else f"~{cpu_s / 3600:.2f} CPU-h" + (f" ({how})" if how else "")
         every.append((j, cpu_s))
         lines.append(" ".join(j.command(Path(out).resolve(), entry)) + f"    # {est}")
     lines += summary_lines(every)

@@ -377,7 +377,7 @@ def done_status(job: Job, out: str | Path) -> tuple[bool, str]:
 @dataclass
 class Outcome:
     job: Job
-    status: str              # finished | skipped | failed
+    status: str              # finished | skipped | failed | deferred (--hours: left for the next grid)
     rc: int | None = None
     wall_s: float = 0.0
     error: str = ""
@@ -466,24 +466,66 @@ def _uses_gpu(job: Job) -> bool:
     return str(flag_values(job.flags).get("device", "cpu")).startswith("cuda")
 
 
-def _unless_done(job: Job, out: Path, entry: Path, env: dict[str, str]):
+class TimeLimit:
+    """``--hours H``: a run starts only if its estimated CPU time ends within H hours of the grid's
+    start, so that a batch job's time limit (or a machine's) does not cut runs off halfway; the runs
+    left over are "deferred" and the same command starts them later.  One run per core makes a
+    run's wall-clock about its CPU time.  A run is priced when a worker is about to start it, as
+    the dry run prices it (protocol/cost.py: its method's finished runs, speeds.json, the share a
+    checkpointed run has left), so each finished run sharpens the estimate of the next; a run that
+    nothing prices starts.  Holds only plain data, so that Ray can send it to its workers."""
+
+    def __init__(self, hours: float, jobs: Sequence[Job], out: str | Path, clock=time.time):
+        self.ends_at = clock() + hours * 3600.0
+        self.jobs, self.out, self.clock = list(jobs), Path(out), clock
+
+    def cost_s(self, job: Job) -> float:
+        from protocol import cost
+        same = [j for j in self.jobs if (j.task, j.method) == (job.task, job.method)] or [job]
+        try:
+            tasks = {job.task: _registry().get_task(job.task)}
+        except Exception:                     # unknown task: nothing prices it
+            return math.nan
+        _, priced = cost.price(same + [job], tasks, self.out, lambda j: done_status(j, self.out)[0])
+        return priced.get(job, (math.nan, ""))[0]
+
+    def fits(self, job: Job) -> bool:
+        c = self.cost_s(job)
+        return not math.isfinite(c) or self.clock() + c <= self.ends_at
+
+
+DEFERRED = "deferred"                     # _unless_done's answer for a run --hours leaves for later
+
+
+def _unless_done(job: Job, out: Path, entry: Path, env: dict[str, str], limit: TimeLimit | None = None):
     """Run the job, unless its run has been finished since the grid planned it (by another grid
-    or a hand-started run into the same folder): then None, and the job counts as skipped."""
+    or a hand-started run into the same folder): then None, and the job counts as skipped; or
+    unless it would not end within ``limit``: then DEFERRED."""
     if done_status(job, out)[0]:
         return None
+    if limit is not None and not limit.fits(job):
+        return DEFERRED
     return execute_command(job.command(out, entry), str(REPO), env)
 
 
-def run_local(jobs: Sequence[Job], out: Path, workers: int, entry: Path, report=print) -> list[Outcome]:
+def _outcome(out: Path, job: Job, got) -> Outcome:
+    if got is None:
+        return Outcome(job, "skipped")
+    if isinstance(got, str):                  # DEFERRED (a copy of it, from a Ray worker)
+        return Outcome(job, "deferred", error="would not end within --hours")
+    return _record(out, job, *got)
+
+
+def run_local(jobs: Sequence[Job], out: Path, workers: int, entry: Path, report=print,
+              limit: TimeLimit | None = None) -> list[Outcome]:
     outcomes: list[Outcome] = []
     env = _child_env()
     with cf.ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        futs = {pool.submit(_unless_done, j, out, entry, env): j for j in jobs}
+        futs = {pool.submit(_unless_done, j, out, entry, env, limit): j for j in jobs}
         for k, fut in enumerate(cf.as_completed(futs), 1):
             job = futs[fut]
             try:
-                got = fut.result()
-                o = Outcome(job, "skipped") if got is None else _record(out, job, *got)
+                o = _outcome(out, job, fut.result())
             except Exception as exc:          # could not even start the process
                 o = Outcome(job, "failed", None, 0.0, error=repr(exc))
             outcomes.append(o)
@@ -492,7 +534,7 @@ def run_local(jobs: Sequence[Job], out: Path, workers: int, entry: Path, report=
 
 
 def run_ray(jobs: Sequence[Job], out: Path, workers: int, entry: Path, address: str | None,
-            report=print) -> list[Outcome]:
+            report=print, limit: TimeLimit | None = None) -> list[Outcome]:
     """Each run is a Ray task with one CPU (and one GPU with --device cuda).  On a multi-node cluster
     the repository must sit at the same path on every node and --out on a shared filesystem."""
     try:
@@ -507,7 +549,7 @@ def run_ray(jobs: Sequence[Job], out: Path, workers: int, entry: Path, address: 
     env = _child_env()
     refs = {}
     for j in jobs:
-        ref = task.options(num_cpus=1, num_gpus=1 if _uses_gpu(j) else 0).remote(j, out, entry, env)
+        ref = task.options(num_cpus=1, num_gpus=1 if _uses_gpu(j) else 0).remote(j, out, entry, env, limit)
         refs[ref] = j
     outcomes: list[Outcome] = []
     pending = list(refs)
@@ -515,8 +557,7 @@ def run_ray(jobs: Sequence[Job], out: Path, workers: int, entry: Path, address: 
         ready, pending = ray.wait(pending, num_returns=1)
         job = refs[ready[0]]
         try:
-            got = ray.get(ready[0])
-            o = Outcome(job, "skipped") if got is None else _record(out, job, *got)
+            o = _outcome(out, job, ray.get(ready[0]))
         except Exception as exc:              # the task itself died (node lost, ...)
             o = Outcome(job, "failed", None, 0.0, error=repr(exc))
         outcomes.append(o)
@@ -586,15 +627,16 @@ def _manifest(out: Path, argv: Sequence[str], info: dict, outcomes: Sequence[Out
             "versions": versions(), "git_commit": git_commit(),
             "machine": {"node": platform.node(), "platform": platform.platform(), "cpus": os.cpu_count()},
             **info,
-            "counts": {s: sum(o.status == s for o in outcomes) for s in ("finished", "skipped", "failed")},
+            "counts": {s: sum(o.status == s for o in outcomes) for s in ("finished", "skipped", "failed", "deferred")},
             "runs": [{**asdict(o.job), "folder": str(o.job.folder(out)), "status": o.status, "rc": o.rc,
                       "wall_s": round(o.wall_s, 3), "error": o.error, "log": o.log} for o in outcomes]}
 
 
 def run_grid(jobs: Sequence[Job], out: str | Path, workers: int = 1, backend: str = "local",
              ray_address: str | None = None, entry: str | Path = RUN_PY, argv: Sequence[str] = (),
-             info: dict | None = None, report=print) -> list[Outcome]:
-    """Skip finished runs, execute the rest, write the manifest; returns every job's outcome."""
+             info: dict | None = None, report=print, hours: float = 0.0) -> list[Outcome]:
+    """Skip finished runs, execute the rest (with ``hours``, only those that end within them:
+    TimeLimit), write the manifest; returns every job's outcome."""
     out = Path(out).resolve()          # the runs start in the repository root, not in the caller's folder
     out.mkdir(parents=True, exist_ok=True)
     started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
@@ -611,17 +653,19 @@ def run_grid(jobs: Sequence[Job], out: str | Path, workers: int = 1, backend: st
         else:
             # killed or crashed: run.py continues from the folder's checkpoint if there is one
             todo.append(j)
+    limit = TimeLimit(hours, todo, out) if hours else None
     report(f"grid: {len(outcomes) + len(todo)} runs, {len(outcomes)} already finished, {len(todo)} to run "
-           f"({backend}, {workers} worker{'s' * (workers != 1)}) -> {out}")
+           f"({backend}, {workers} worker{'s' * (workers != 1)}) -> {out}"
+           + (f"; only runs that end within {hours:g} h start" if limit else ""))
     passing_on = backend == "local" and threading.current_thread() is threading.main_thread()
     before = {signum: signal.signal(signum, _pass_signal_on) for signum in (signal.SIGTERM, signal.SIGHUP)} \
         if passing_on else {}
     try:
         with GpuSampler(out) as gpu:
             if backend == "local":
-                outcomes += run_local(todo, out, workers, Path(entry), report)
+                outcomes += run_local(todo, out, workers, Path(entry), report, limit)
             elif backend == "ray":
-                outcomes += run_ray(todo, out, workers, Path(entry), ray_address, report)
+                outcomes += run_ray(todo, out, workers, Path(entry), ray_address, report, limit)
             else:
                 raise UsageError(f"--backend: expected local or ray, got {backend!r}")
     finally:
@@ -634,8 +678,11 @@ def run_grid(jobs: Sequence[Job], out: str | Path, workers: int = 1, backend: st
     (out / "_grid").mkdir(exist_ok=True)
     write_json_atomic(out / "_grid" / f"manifest-{stamp}.json", manifest)
     failed = [o for o in outcomes if o.status == "failed"]
+    deferred = sum(o.status == "deferred" for o in outcomes)
     report(f"grid done: {sum(o.status == 'finished' for o in outcomes)} finished, "
            f"{sum(o.status == 'skipped' for o in outcomes)} skipped, {len(failed)} failed"
+           + (f", {deferred} deferred (would not end within --hours {hours:g}; the same command starts them)"
+              if deferred else "")
            + ("".join(f"\n  FAILED {o.job.label()}: {o.error.splitlines()[-1] if o.error else ''}" for o in failed)))
     return outcomes
 
@@ -797,6 +844,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--report-family", default="paper", choices=["paper", "full"],
                    help="Holm's primary family: one primary pair per task (paper, Sec. VI) or every pair (full)")
     p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
+    p.add_argument("--hours", type=float, default=0.0,
+                   help="start only the runs whose estimated CPU time (the dry run's) ends within this many "
+                        "hours of the grid's start, e.g. a batch job's time limit; the rest wait for the next "
+                        "grid (default: no limit)")
     p.add_argument("--entry", default=str(RUN_PY), help=argparse.SUPPRESS)   # tests: a fake run.py
     return p
 
@@ -817,6 +868,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if ns.workers < 1:
         raise UsageError(f"--workers: must be >= 1, got {ns.workers}")
+    if not (math.isfinite(ns.hours) and ns.hours >= 0):
+        raise UsageError(f"--hours: expected a number of hours > 0 (0: no limit), got {ns.hours:g}")
     if ns.backend == "ray" and not ns.dry_run:
         try:                                  # before any folder is made, not once the grid has started
             import ray  # noqa: F401
@@ -867,5 +920,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     info = {"protocol": ns.protocol or "custom", "seeds": sorted({j.seed for j in jobs}),
             "ablations": ablations, "passthrough": list(passthrough), "notes": notes}
-    outcomes = run_grid(jobs, ns.out, ns.workers, ns.backend, ns.ray_address, ns.entry, argv, info)
+    outcomes = run_grid(jobs, ns.out, ns.workers, ns.backend, ns.ray_address, ns.entry, argv,
+                        {**info, "hours": ns.hours}, hours=ns.hours)
     return 1 if any(o.status == "failed" for o in outcomes) else 0

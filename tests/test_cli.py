@@ -133,6 +133,8 @@ CASES: list[Case] = [
     Case("negative seed", base("--seed", "-1"), 2, "--seed: must be between 0 and 2147483647, got -1"),
     Case("negative seeds in a grid", ("--algo", "ppo,h-ppo", "--env", "CartPole-v1", "--seeds", "-1",
                                       "--out", "{out}"), 2, "--seeds: every seed must be between 0 and"),
+    Case("a grid's time limit below 0", ("--algo", "ppo,h-ppo", "--env", "CartPole-v1", "--hours", "-2",
+                                         "--out", "{out}"), 2, "--hours: expected a number of hours > 0"),
     Case("absurd number of evaluation episodes", base("--eval-episodes", "100000"), 2,
          "--eval-episodes: must be between 1 and 1000"),
     Case("a tag that leaves the run layout", base("--tag", "../../../x"), 2, "--tag: '../../../x' is not a plain name"),

@@ -89,3 +89,28 @@ def test_dry_run_prices_the_rest_of_a_resumed_grid_from_its_finished_runs(tmp_pa
     assert any(ln.startswith("estimated CPU time: 0.4 CPU-hours for 3 runs") for ln in out)
     assert ("finished: 2 runs, 0.2 CPU-hours measured (1 of them record it); to run: 1 runs, about 0.2 "
             "CPU-hours") in out
+
+
+def test_an_interrupted_run_is_priced_by_the_share_it_has_left(tmp_path, monkeypatch):
+    """A folder with a checkpoint continues from it: the estimate is scaled by 1 - last evaluation's
+    step / budget; without a checkpoint (or with --fresh) the run starts over and costs it all."""
+    from protocol.grid import protocol_jobs
+    from runkeeper.checkpoint import CHECKPOINT_FILE
+    monkeypatch.setattr(cost, "load_speeds", lambda path=cost.SPEEDS: {
+        "CartPole-v1|dqn": {"train_cpu_s_per_step": 2e-3, "eval_cpu_s_per_episode": 0.1}})
+    from predicates import registry
+    tasks = {"CartPole-v1": registry.get_task("CartPole-v1")}
+    jobs, _ = protocol_jobs("small", (0, 7), (), ("dqn",), ("CartPole-v1",))
+    full = 50_000 * 2e-3 + 21 * 10 * 0.1
+    for job in jobs:
+        folder = job.folder(tmp_path)
+        folder.mkdir(parents=True)
+        (folder / "evals.csv").write_text("step,return_mean\n0,9.0\n2500,10.0\n12500,20.0\n")
+    (jobs[0].folder(tmp_path) / CHECKPOINT_FILE).write_bytes(b"")
+    assert cost.left_fraction(jobs[0].folder(tmp_path), 50_000) == 0.75
+    assert cost.left_fraction(jobs[1].folder(tmp_path), 50_000) == 1.0          # no checkpoint: from scratch
+    refresh = jobs[0].__class__(jobs[0].algo, jobs[0].task, jobs[0].seed, flags=jobs[0].flags + ("--fresh",))
+    _, priced = cost.price(jobs + [refresh], tasks, tmp_path, lambda j: False)
+    assert math.isclose(priced[jobs[0]][0], 0.75 * full) and priced[jobs[0]][1] == "25% done"
+    assert math.isclose(priced[jobs[1]][0], full) and priced[jobs[1]][1] == ""
+    assert math.isclose(priced[refresh][0], full)

@@ -115,7 +115,7 @@ def test_grid_runs_every_job_once_and_resumes(fake, tmp_path):
             for s in (0, 7, 13):
                 assert (out / task / algo / f"seed{s}" / "summary.json").exists()
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["counts"] == {"finished": 12, "skipped": 0, "failed": 0}
+    assert manifest["counts"] == {"finished": 12, "skipped": 0, "failed": 0, "deferred": 0}
     assert {"versions", "git_commit", "machine", "command", "seeds"} <= set(manifest)
     assert manifest["seeds"] == [0, 7, 13]
     # the second invocation skips everything and starts nothing
@@ -220,7 +220,7 @@ def test_a_run_finished_by_another_process_after_planning_is_skipped_not_run(fak
     assert grid.main(args) == 0
     assert calls(out) == ["T ppo  0 fresh=False", "T ppo  7 fresh=False (other)"]   # the grid did not run 7
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["counts"] == {"failed": 0, "finished": 1, "skipped": 1}, manifest["counts"]
+    assert manifest["counts"] == {"failed": 0, "finished": 1, "skipped": 1, "deferred": 0}, manifest["counts"]
     assert grid.done_status(grid.Job("ppo", "T", 7, "", ()), out) == (True, "")
 
 
@@ -372,6 +372,56 @@ def test_bad_grid_input():
         grid.main(["--algo", "ppo,h-ppo"])
     with pytest.raises(UsageError, match="--workers"):
         grid.main(["--algo", "ppo,h-ppo", "--env", "T", "--workers", "0"])
+    for hours in ("-1", "nan", "inf"):
+        with pytest.raises(UsageError, match="--hours"):
+            grid.main(["--algo", "ppo,h-ppo", "--env", "T", "--hours", hours])
+
+
+def test_hours_starts_only_the_runs_that_end_in_time_and_the_same_command_starts_the_rest(fake, tmp_path,
+                                                                                         monkeypatch, capsys):
+    """--hours: a run whose estimate would end after the limit is not started but deferred (exit 0,
+    counted in the manifest); the same command without the limit, or a later grid, runs just those."""
+    out = tmp_path / "runs"
+    out.mkdir()
+    monkeypatch.setattr(grid.TimeLimit, "cost_s", lambda self, job: 1e7 if job.seed == 7 else 1.0)
+    assert grid_main(fake, out, "--hours", "1") == 0
+    assert {c.split()[2] for c in calls(out)} == {"0", "13"} and len(calls(out)) == 8
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["counts"] == {"finished": 8, "skipped": 0, "failed": 0, "deferred": 4}
+    assert manifest["hours"] == 1.0
+    assert {r["seed"] for r in manifest["runs"] if r["status"] == "deferred"} == {7}
+    assert "4 deferred (would not end within --hours 1" in capsys.readouterr().out
+    assert grid_main(fake, out) == 0
+    assert sorted(c.split()[2] for c in calls(out)[8:]) == ["7"] * 4
+
+
+def test_the_time_limit_prices_each_run_when_it_would_start(tmp_path, monkeypatch):
+    """A run starts only if now + its estimate is within the limit (so a short run can still fill
+    the end); one nothing prices starts; the estimate takes runs that finished since the grid began."""
+    import math
+    from protocol import cost
+    from protocol.grid import flag_values, protocol_jobs
+    jobs, _ = protocol_jobs("small", (0, 7, 13), (), ("dqn",), ("CartPole-v1",))
+    now = [0.0]
+    limit = grid.TimeLimit(1.0, jobs, tmp_path, clock=lambda: now[0])
+    costs = {0: 3000.0, 7: 3000.0, 13: 500.0}
+    monkeypatch.setattr(limit, "cost_s", lambda job: costs.get(job.seed, math.nan))
+    assert limit.fits(jobs[0])
+    now[0] = 3000.0
+    assert not limit.fits(jobs[1]) and limit.fits(jobs[2])          # 3000 + 500 <= 3600
+    assert limit.fits(grid.Job("dqn", "CartPole-v1", 21, flags=jobs[0].flags))   # unpriced: starts
+    monkeypatch.undo()
+    monkeypatch.setattr(cost, "load_speeds", lambda path=cost.SPEEDS: {
+        "CartPole-v1|dqn": {"train_cpu_s_per_step": 2e-3, "eval_cpu_s_per_episode": 0.1}})
+    fresh = grid.TimeLimit(1.0, jobs, tmp_path)
+    assert math.isclose(fresh.cost_s(jobs[1]), 50_000 * 2e-3 + 21 * 10 * 0.1)   # by speeds.json
+    folder = jobs[0].folder(tmp_path)                 # seed 0 finishes meanwhile, at 720 CPU s
+    folder.mkdir(parents=True)
+    args = {"algo": "dqn", "env": "CartPole-v1", "seed": 0, "tag": "", **flag_values(jobs[0].flags)}
+    (folder / "config.json").write_text(json.dumps({"args": args}))
+    (folder / "summary.json").write_text(json.dumps({"status": "finished", "budget_used": 50_000, "cpu_s": 720.0}))
+    assert math.isclose(fresh.cost_s(jobs[1]), 720.0)
+    assert math.isnan(grid.TimeLimit(1.0, [], tmp_path).cost_s(grid.Job("ppo", "NoSuchTask", 0)))
 
 
 def test_paper_protocol_expansion(capsys):
