@@ -108,6 +108,20 @@ QUOTES = [
     ("doorkey-a2c-150k", "h-a2c", lambda r: f"H-A2C's at {r['earliest']:.0f})"),
     ("doorkey-a2c", "a2c", lambda r: f"A2C's {r['n']} seeds reach the pair's mark at a median of {r['steps80']:.0f} steps"),
     ("doorkey-a2c", "a2c", lambda r: f"and {r['ends_above']} of them end above it"),
+    ("doorkey-a2c", "h-a2c", lambda r: f"at a median of {r['steps80']:.0f} steps, all "
+                                       f"{'ten' if r['crossed'] == r['n'] == 10 else r['crossed']} of them, the first "
+                                       f"at {r['earliest']:.0f}"),
+    ("doorkey-a2c", "a2c", lambda r: f"A2C's reach it at {r['steps80']:.0f}"),
+    ("doorkey-a2c", "h-a2c", lambda r: f"mean evaluation is {r['early']:.3f} and A2C's"),
+    ("doorkey-a2c", "a2c", lambda r: f"and A2C's {r['early']:.3f}"),
+    ("doorkey-a2c", "h-a2c", lambda r: "(Welch p < 0.001)" if r["p_early"] < 0.001 else f"(Welch p = {r['p_early']:.3f})"),
+    ("doorkey-a2c", "h-a2c", lambda r: f"KL(pi' || pi_theta) is {r['kl'][0]:.4f} nats per decision before 1/3 of "
+                                       f"the budget, {r['kl'][1]:.4f} up to the anneal and {r['kl'][2]:.4f} during it"),
+    ("doorkey-a2c", "h-a2c", lambda r: f"close to the {r['kl'][1]:.4f} that the ten seeds average"),
+    ("doorkey-a2c", "h-a2c", lambda r: f"H-A2C's final score ({r['final']:.3f} ± {r['final_sd']:.3f})"),
+    ("doorkey-a2c", "a2c", lambda r: f"above A2C's ({r['final']:.3f} ± {r['final_sd']:.3f})"),
+    ("doorkey-ppo", "h-ppo+hp-only", lambda r: f"reaches the mark at a median of {r['steps80']:.0f} steps"),
+    ("doorkey-ppo", "h-ppo+hp-only", lambda r: f"and ends at {r['final']:.3f} ± {r['final_sd']:.3f}"),
     ("lunarlander-ppo", "h-ppo", lambda r: f"holds it at a median of {r['held']:.0f} steps"),
     ("lunarlander-ppo", "ppo", lambda r: f"and PPO at {r['held']:.0f}"),
     ("lunarlander-ppo", "h-ppo", lambda r: f"{r['ends_above']} H-PPO seeds"),
@@ -162,11 +176,14 @@ def test_the_quick_start_quotes_the_spread_of_h_a2c_s_final_scores(analyse):
     assert text in _readme(), f"README's quick start no longer says {text!r}"
 
 
-def test_the_readme_quotes_the_prior_s_push_on_the_subgoal_acts(analyse):
-    n, at_event, elsewhere = analyse.subgoal_push("doorkey-a2c-150k", write=False)["h-a2c"]
-    text = (f"{100 * (at_event - 1):.1f}% more likely: pi'(a|s) / pi(a|s) = {at_event:.3f} over the {n} audited "
-            f"decisions after which has_key or door_unlocked rose, and {elsewhere:.4f} over all the others")
-    assert text in _readme(), f"README no longer says {text!r}: python results/diagnosis/analyse.py doorkey-a2c-150k"
+@pytest.mark.parametrize("study,words", [
+    ("doorkey-a2c-150k", "{pct}% more likely: pi'(a|s) / pi(a|s) = {at:.3f} over the {n} audited decisions after "
+                         "which has_key or door_unlocked rose, and {other:.4f} over all the others"),
+    ("doorkey-a2c", "{pct}% more likely (pi'/pi = {at:.3f} over the {n} audited decisions that did it)")])
+def test_the_readme_quotes_the_prior_s_push_on_the_subgoal_acts(analyse, study, words):
+    n, at_event, elsewhere = analyse.subgoal_push(study, write=False)["h-a2c"]
+    text = words.format(pct=f"{100 * (at_event - 1):.1f}", at=at_event, n=n, other=elsewhere)
+    assert text in _readme(), f"README no longer says {text!r}: python results/diagnosis/analyse.py {study}"
 
 
 @pytest.mark.parametrize("study,text", [("lunarlander-ppo", "0.0025 of |r| per audited step"),
@@ -237,3 +254,70 @@ def test_the_readme_quotes_the_sokoban_h_a2c_probe_that_left_the_a2c_pair_out():
     means = [v[(steps >= a) & (steps <= b)].mean() for a, b in
              ((1_000_000, 1_300_000), (1_350_000, 1_650_000), (1_700_000, 2_000_000))]
     assert f"with means of {means[0]:.2f}, {means[1]:.2f} and {means[2]:.2f}" in readme
+
+
+NETWORK = ROOT / "results" / "diagnosis" / "network.py"
+
+
+@pytest.fixture(scope="module")
+def network():
+    spec = importlib.util.spec_from_file_location("network", NETWORK)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _doorkey_agent():
+    import torch
+    from predicates import registry
+    from runkeeper.networks import ActorCritic
+    from gymnasium import spaces
+    task = registry.get_task("MiniGrid-DoorKey-5x5")
+    torch.manual_seed(0)
+    agent = ActorCritic(spaces.Box(0, 255, (40, 40, 3), np.uint8), spaces.Discrete(7), task.network)
+    obs = torch.as_tensor(np.random.default_rng(0).integers(0, 256, (64, 40, 40, 3)), dtype=torch.uint8)
+    return agent, obs
+
+
+def test_a_network_whose_conv_features_never_fire_answers_every_state_alike(network):
+    """network.health: a fresh network depends on its input; one whose last conv layer is pushed below
+    0 everywhere (every feature off, as H-A2C seed 123's) gives one value and one set of logits."""
+    import torch
+    agent, obs = _doorkey_agent()
+    alive = network.health(agent, obs)
+    assert alive["conv_off"] < 0.9 and alive["value_sd"] > 1e-3 and alive["logits_sd"] > 1e-4
+    with torch.no_grad():
+        agent.body.conv[4].bias.fill_(-1e3)
+    dead = network.health(agent, obs)
+    assert dead["conv_off"] == 1.0 and dead["value_sd"] == 0.0 and dead["logits_sd"] == 0.0
+    assert sorted(dead["greedy"])[-1] == len(obs)                       # one action for every state
+
+
+def test_a_collapse_is_the_first_window_below_half_the_best_after_it(network):
+    step = np.arange(0, 200_000, 1000, dtype=float)
+    ret = np.where(step < 50_000, 0.1, np.where(step < 110_000, 0.9, np.where(step < 120_000, 0.5, 0.2)))
+    ent, ev, kl = np.full_like(step, 1.5), np.full_like(step, 0.9), np.full_like(step, 0.005)
+    got = network.collapse(step, ret, ent, ev, kl)
+    assert got["collapse_step"] == 120_000 and got["best"] == pytest.approx(0.9)
+    # "before" ends a window early: the window just before the collapse already falls (0.5)
+    assert got["ret_before"] == pytest.approx(0.9) and got["ret_after"] == pytest.approx(0.2)
+    steady = network.collapse(step, np.where(step < 50_000, 0.1, 0.9), ent, ev, kl)
+    assert np.isnan(steady["collapse_step"]) and np.isnan(steady["ret_after"])
+
+
+def test_the_readme_quotes_the_dead_network_of_h_a2c_seed_123():
+    import csv
+    rows = {r["run"]: r for r in csv.DictReader((ROOT / "results" / "diagnosis" / "doorkey-a2c" / "network.csv").open())}
+    dead = rows.pop("h-a2c/seed123")
+    f = {k: float(v) for k, v in dead.items() if k not in ("run", "greedy")}
+    assert f["conv_off"] == 1.0 and f["value_sd"] == 0.0 and dead["greedy"] == "0 0 0 1600 0 0 0"
+    assert len(rows) == 9 and all(r["collapse_step"] == "nan" for r in rows.values())
+    off = [float(r["conv_off"]) for r in rows.values()]
+    sd = [float(r["value_sd"]) for r in rows.values()]
+    for text in (f"at {f['collapse_step']:.0f} steps, the mean training return falls from {f['ret_before']:.3f} "
+                 f"to {f['ret_after']:.3f}, the policy's entropy rises from {f['ent_before']:.3f} to {f['ent_after']:.3f}",
+                 f"explained variance drops from {f['ev_before']:.3f} to {f['ev_after']:.3f}",
+                 f"the logged KL was {f['kl_before']:.4f} nats per decision",
+                 f"have {100 * min(off):.0f}–{100 * max(off):.0f}% of those features off and a value sd of "
+                 f"{min(sd):.3f}–{max(sd):.3f}"):
+        assert text in _readme(), f"README no longer says {text!r}: python results/diagnosis/network.py"

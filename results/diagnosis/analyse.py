@@ -62,7 +62,7 @@ STUDIES = {
 MARK_FROM = {"doorkey-a2c-150k": "doorkey-a2c"}
 #: studies whose audit trails are read for the prior's push on the acts that reach a subgoal: the
 #: predicates whose rise marks one (DoorKey: picking up the key, unlocking the door)
-SUBGOALS = {"doorkey-a2c-150k": ("has_key", "door_unlocked")}
+SUBGOALS = {"doorkey-a2c-150k": ("has_key", "door_unlocked"), "doorkey-a2c": ("has_key", "door_unlocked")}
 PHASES = ((0.0, 1 / 3), (1 / 3, 0.65), (0.65, 1.0 + 1e-9))
 #: train.csv's estimate of KL(pi' || pi_theta): the discrete learners' exact one, H-SAC's from its
 #: SIR pick over the K candidates (hp_hr/sir.py)
