@@ -8,7 +8,9 @@ of its own that says why; a refactor must leave them byte-identical.
 
 Each case runs ``run.py`` in a subprocess with the numerics pinned, so that the same code gives the
 same bits on other x86 CPUs too: one thread, torch's generic CPU kernels (``ATEN_CPU_CAPABILITY=default``),
-MKL's conditional numerical reproducibility (``MKL_CBWR=COMPATIBLE``) and one OpenBLAS kernel set.
+MKL's conditional numerical reproducibility (``MKL_CBWR=COMPATIBLE``), one OpenBLAS kernel set, and
+oneDNN's convolutions held to AVX2 (``ONEDNN_MAX_CPU_ISA=AVX2``: ATEN_CPU_CAPABILITY does not reach
+oneDNN, and on an AVX-512 CPU its kernels round the CNN cases' losses differently in the 8th digit).
 The time columns (``wall_s``, ``sps``, ``eval_s``) are dropped; everything else is kept as written.
 """
 from __future__ import annotations
@@ -27,7 +29,7 @@ ROOT = HERE.parents[1]
 TIME_COLUMNS = {"wall_s", "sps", "eval_s"}
 PINNED_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
               "ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE", "OPENBLAS_CORETYPE": "Haswell",
-              "PYTHONHASHSEED": "0"}
+              "ONEDNN_MAX_CPU_ISA": "AVX2", "PYTHONHASHSEED": "0"}
 
 PPO_TINY = ["--num-envs", "2", "--steps-per-update", "64", "--minibatch-size", "32", "--update-epochs", "2"]
 CASES: dict[str, list[str]] = {
