@@ -151,6 +151,24 @@ RUN_FILES = ("evals.csv", "train.csv", "summary.json", "audit.jsonl", "trace.jso
 RUN_GLOBS = ("events.out.tfevents.*", "videos/eval-step*.mp4")
 
 
+def cpu_kind() -> dict[str, str]:
+    """The CPU's model name and the vector instructions torch's kernels use on it (AVX2, AVX512, ...):
+    the same seed gives the same run bit for bit only on the same kind of CPU, because kernels for
+    other instruction sets round differently and a long run's trajectory then drifts apart."""
+    model = ""
+    try:
+        model = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                      if ln.startswith("model name")), "")
+    except OSError:
+        pass
+    try:
+        import torch
+        capability = str(torch.backends.cpu.get_cpu_capability())
+    except (ImportError, AttributeError):
+        capability = ""
+    return {"cpu_model": model or platform.processor(), "cpu_capability": capability}
+
+
 def folder_state(folder: Path, args: Any) -> bool:
     """Whether a run in ``folder`` continues from its checkpoint (True) or starts (False); reads, never
     writes.  A folder whose run ended (summary.json: finished, failed or unreadable) is refused unless
@@ -218,7 +236,7 @@ class Run:
                            "predicates": list(task.predicate_names)},
                   "versions": versions(), "git_commit": git_commit(),
                   "machine": {"node": platform.node(), "platform": platform.platform(),
-                              "processor": platform.processor(), "cpus": os.cpu_count()},
+                              "processor": platform.processor(), "cpus": os.cpu_count(), **cpu_kind()},
                   "command": sys.argv}
         write_json_atomic(self.dir / "config.json", config)
         self.evals = CsvLog(self.dir / "evals.csv", EVAL_FIELDS)

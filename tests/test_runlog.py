@@ -41,6 +41,8 @@ def test_folder_files_and_columns(tmp_path):
     summary = run.finish(100)
     cfg = json.loads((run.dir / "config.json").read_text())
     assert cfg["args"]["algo"] == "dqn" and "torch" in cfg["versions"] and "git_commit" in cfg
+    import torch                                   # the kind of CPU: a seed repeats bit for bit only on the same
+    assert cfg["machine"]["cpu_capability"] == str(torch.backends.cpu.get_cpu_capability()) != ""
     rows = list(csv.DictReader(open(run.dir / "evals.csv")))
     assert tuple(rows[0]) == EVAL_FIELDS and len(rows) == 11
     returns = [float(r["return_mean"]) for r in rows]
