@@ -137,6 +137,13 @@ QUOTES = [
                                                    f"(p = {r['p_final']:.2f})"),
     ("lunarlander-ppo", "h-ppo+hr-only", lambda r: f"and HR only {r['n'] - r['ends_above']} of {r['n']}"),
     ("lunarlander-ppo", "h-ppo+hp-only", lambda r: f"HP only {r['n'] - r['ends_above']} of {r['n']}"),
+    ("lunarlander-ppo", "pbrs-ppo", lambda r: f"ends at {r['final']:.0f} ± {r['final_sd']:.0f} (Welch p = "
+                                              f"{r['p_final']:.2f} against PPO). {r['n'] - r['ends_above']} of its"),
+    ("lunarlander-ppo", "pbrs-ppo", lambda r: f"holds the mark at a median of {r['held']:.0f} steps, against PPO's"),
+    ("lunarlander-ppo", "ppo", lambda r: f"against PPO's {r['held']:.0f}. Holm"),
+    ("lunarlander-ppo", "rnd-ppo", lambda r: f"reaches the mark at a median of {r['steps80']:.0f} steps"),
+    ("lunarlander-ppo", "rnd-ppo", lambda r: f"(Welch p = {r['p_steps']:.3f}; 0.104 after Holm"),
+    ("lunarlander-ppo", "rnd-ppo", lambda r: f"and ends at {r['final']:.0f} ± {r['final_sd']:.0f}."),
     ("pendulum-sac", "h-sac", lambda r: f"moves the SIR pick by {r['kl'][1]:.4f} nats per decision"),
     ("pendulum-sac", "h-sac", lambda r: f"and {r['kl'][2]:.4f} while beta anneals"),
     ("pendulum-sac", "h-sac", lambda r: f"{r['final']:.1f} ± {r['final_sd']:.1f} for H-SAC"),

@@ -156,17 +156,20 @@ def test_the_readme_results_table_is_the_committed_report_table():
 
 
 def test_the_readme_quotes_the_holm_adjusted_p_of_the_report():
-    """README's "What held" quotes p before and after Holm for H-DQN's final score and the adjusted p of
-    DoorKey's A2C steps endpoint: both from results/small/report/table_tests.csv, so that a Holm family
-    that grows (another pair added) cannot leave the README behind."""
+    """README "Results" quotes p before and after Holm for H-DQN's final score, the adjusted p of
+    DoorKey's A2C steps endpoint and of RND-PPO's on LunarLander: all from
+    results/small/report/table_tests.csv, so that a Holm family that grows (another pair added)
+    cannot leave the README behind."""
     import csv
     import re
     rows = {(r["Family"], r["Task"], r["Pair"]): r for r in csv.DictReader((BUNDLE / "report" / "table_tests.csv").open())}
     dqn = rows[("primary", "CartPole-v1", "dqn→h-dqn")]
     a2c = rows[("primary", "MiniGrid-DoorKey-5x5", "a2c→h-a2c")]
+    rnd = rows[("rnd-ppo", "LunarLander-v2", "ppo→rnd-ppo")]
     text = re.sub(r"\s+", " ", (ROOT / "README.md").read_text())
     for quote in (f"Welch p = {float(dqn['p Welch final']):.3f} before Holm, {float(dqn['adj p final']):.3f} after",
-                  f"adjusted p = {float(a2c['adj p steps']):.3f}, where the paper reports"):
+                  f"adjusted p = {float(a2c['adj p steps']):.3f}, where the paper reports",
+                  f"{float(rnd['adj p steps']):.3f} after Holm in its family of three"):
         assert quote in text, f"README no longer says {quote!r}: see results/small/report/table_tests.md"
 
 

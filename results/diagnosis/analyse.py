@@ -51,15 +51,19 @@ STUDIES = {
     "cartpole-dqn": (ROOT / "results" / "small", "CartPole-v1", "dqn", ("h-dqn", "h-dqn+hp-only")),
     "doorkey-ppo": (ROOT / "results" / "small", "MiniGrid-DoorKey-5x5", "ppo", ("h-ppo", "h-ppo+hp-only", "pbrs-ppo")),
     "lunarlander-ppo": ((HERE / "lunarlander-ppo", ROOT / "results" / "small"), "LunarLander-v2", "ppo",
-                        ("h-ppo", "h-ppo+hp-only", "h-ppo+hr-only")),
+                        ("h-ppo", "h-ppo+hp-only", "h-ppo+hr-only", "pbrs-ppo", "rnd-ppo")),
     "pendulum-sac": (ROOT / "results" / "small", "Pendulum-v1", "sac", ("h-sac",)),
     "doorkey-a2c": (ROOT / "results" / "small", "MiniGrid-DoorKey-5x5", "a2c", ("h-a2c",)),
     "doorkey-a2c-150k": (HERE / "doorkey-a2c-150k", "MiniGrid-DoorKey-5x5", "a2c",
                          ("h-a2c", "h-a2c+hp-only", "h-a2c+hr-only")),
+    # A2C's ten 1M seeds rerun on the AVX-512 machine that ran H-A2C's (the bundle's A2C ran on AVX2)
+    "doorkey-a2c-avx512": ((HERE / "doorkey-a2c-avx512", ROOT / "results" / "small"), "MiniGrid-DoorKey-5x5", "a2c",
+                           ("h-a2c",)),
 }
-#: studies whose base never leaves its first evaluation, so that 80% of its own gain is no mark: they
-#: take the mark of the named study instead (here the 1M-step pair's, where A2C does learn)
-MARK_FROM = {"doorkey-a2c-150k": "doorkey-a2c"}
+#: studies whose base never leaves its first evaluation, so that 80% of its own gain is no mark, or that
+#: check the bundle's pair on other runs of its base: they take the mark of the named study instead
+#: (here the 1M-step pair's, where A2C does learn)
+MARK_FROM = {"doorkey-a2c-150k": "doorkey-a2c", "doorkey-a2c-avx512": "doorkey-a2c"}
 #: studies whose audit trails are read for the prior's push on the acts that reach a subgoal: the
 #: predicates whose rise marks one (DoorKey: picking up the key, unlocking the door)
 SUBGOALS = {"doorkey-a2c-150k": ("has_key", "door_unlocked"), "doorkey-a2c": ("has_key", "door_unlocked")}
@@ -259,12 +263,16 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
             after=float(np.mean([window_mean(r, 0.85, 1.0) for r in rs])),
             kl=[float(v) for v in np.nanmean(phases, axis=0)] if len(phases) else None,
         )
-    # the ablations against the full H-variant (the study's first method): is either half enough?
+    # how many seeds cross at all, by Fisher's exact test: the full H-variant (the study's first method)
+    # against the base, and the ablations against the full H-variant (is either half enough?)
+    def fisher(a, b):
+        return float(stats.fisher_exact([[a["crossed"], a["n"] - a["crossed"]], [b["crossed"], b["n"] - b["crossed"]]]).pvalue)
     full = next((r for r in rows if r["method"] == methods[0] and r["n"]), None)
     for r in rows:
         if full is not None and r["method"] in methods[1:] and r["n"]:
-            table = [[full["crossed"], full["n"] - full["crossed"]], [r["crossed"], r["n"] - r["crossed"]]]
-            r["p_hit_vs_full"] = float(stats.fisher_exact(table).pvalue)
+            r["p_hit_vs_full"] = fisher(full, r)
+    if full is not None and rows[0]["n"]:
+        full["p_hit_vs_base"] = fisher(full, rows[0])
     return thr, rows
 
 
@@ -290,6 +298,10 @@ def analyse(name: str) -> None:
               f"{r['steps80']:11.0f} {r['p_steps']:6.3f} {r['held']:9.0f} {r['crossed']:3d} {r['ends_above']:4d} "
               f"{r['early']:9.3f} {r['p_early']:6.3f} "
               f"{r['before']:12.3f} -> {r['after']:9.3f}  {kl_text}")
+    if len(rows) > 1 and "p_hit_vs_base" in rows[1]:
+        full, b = rows[1], rows[0]
+        print(f"  {full['method']}: {full['crossed']} of {full['n']} seeds cross the mark, against {b['crossed']} of "
+              f"{b['n']} for {b['method']} (Fisher's exact p = {full['p_hit_vs_base']:.3f})")
     for r in rows:
         if "p_hit_vs_full" in r:
             full = rows[1]                                   # the study's first method (summarise)
