@@ -173,6 +173,19 @@ def test_the_readme_quotes_the_holm_adjusted_p_of_the_report():
         assert quote in text, f"README no longer says {quote!r}: see results/small/report/table_tests.md"
 
 
+def test_the_readme_quotes_the_dry_run_of_the_committed_study(tmp_path, capsys):
+    """README "Where the study stands" quotes what the dry run prints for the committed runs."""
+    import re
+    root = committed_runs(tmp_path)
+    assert grid.main(["--protocol", "small", "--dry-run", "--out", str(root)]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("finished:"))
+    done, hours, todo, left = re.match(r"finished: (\d+) runs, ([\d.,]+) CPU-hours measured.*; to run: (\d+) runs, "
+                                       r"about ([\d.,]+) CPU-hours", line).groups()
+    text = re.sub(r"\s+", " ", (ROOT / "README.md").read_text())
+    for quote in (f"{done} runs finished ({hours} CPU-hours measured where recorded", f"{todo} to run at about {left} CPU-hours"):
+        assert quote in text, f"README no longer says {quote!r}: python run.py --protocol small --dry-run --out results/small"
+
+
 def quick_start_section(text: str) -> str:
     return text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
 
