@@ -120,6 +120,10 @@ QUOTES = [
     ("doorkey-a2c", "h-a2c", lambda r: f"close to the {r['kl'][1]:.4f} that the ten seeds average"),
     ("doorkey-a2c", "h-a2c", lambda r: f"H-A2C's final score ({r['final']:.3f} ± {r['final_sd']:.3f})"),
     ("doorkey-a2c", "a2c", lambda r: f"above A2C's ({r['final']:.3f} ± {r['final_sd']:.3f})"),
+    ("doorkey-a2c-avx512", "a2c", lambda r: f"reach the mark at a median of {r['steps80']:.0f} steps ({r['crossed']} of "
+                                            f"{r['n']} cross it)"),
+    ("doorkey-a2c-avx512", "a2c", lambda r: f"and end at {r['final']:.3f} ± {r['final_sd']:.3f}. H-A2C's"),
+    ("doorkey-a2c-avx512", "h-a2c", lambda r: f"(Welch p = {r['p_steps']:.3f} on the steps)"),
     ("doorkey-ppo", "h-ppo+hp-only", lambda r: f"reaches the mark at a median of {r['steps80']:.0f} steps"),
     ("doorkey-ppo", "h-ppo+hp-only", lambda r: f"and ends at {r['final']:.3f} ± {r['final_sd']:.3f}"),
     ("lunarlander-ppo", "h-ppo", lambda r: f"holds it at a median of {r['held']:.0f} steps"),
@@ -215,6 +219,12 @@ def test_the_readme_quotes_the_doorkey_a2c_budget_probe():
     text = (f"scored 0 up to {first - 30000} steps, then {after[first]:.2f} at {first} and "
             f"{after[first + 30000]:.2f} at {first + 30000}")
     assert text in _readme(), text
+
+
+def _evals_at(folder: Path):
+    import csv
+    rows = list(csv.DictReader((folder / "evals.csv").open()))
+    return np.array([int(r["step"]) for r in rows]), np.array([float(r["return_mean"]) for r in rows])
 
 
 def _evals(*parts):
@@ -328,3 +338,46 @@ def test_the_readme_quotes_the_dead_network_of_h_a2c_seed_123():
                  f"have {100 * min(off):.0f}–{100 * max(off):.0f}% of those features off and a value sd of "
                  f"{min(sd):.3f}–{max(sd):.3f}"):
         assert text in _readme(), f"README no longer says {text!r}: python results/diagnosis/network.py"
+
+
+def test_the_readme_quotes_two_a2c_seeds_that_changed_their_outcome_with_the_cpu():
+    """README "Long runs": A2C DoorKey seed 13 learns on the AVX2 machine (results/small) and not on the
+    AVX-512 one (results/diagnosis/doorkey-a2c-avx512); seed 21 the other way round."""
+    def returns(root, seed):
+        steps, ret = _evals_at(root / "MiniGrid-DoorKey-5x5" / "a2c" / f"seed{seed}")
+        return dict(zip(steps.tolist(), ret.tolist()))
+    avx2, avx512 = ROOT / "results" / "small", ROOT / "results" / "diagnosis" / "doorkey-a2c-avx512"
+    old13, new13, old21, new21 = returns(avx2, 13), returns(avx512, 13), returns(avx2, 21), returns(avx512, 21)
+    first = min(k for k, v in old13.items() if v > 0)
+    assert old13[first] >= 0.965 and all(v >= 0.965 for k, v in old13.items() if first <= k < 1_000_000)
+    assert not any(new13.values()) and max(new13) == 1_000_000
+    assert not any(old21.values()) and max(new21.values()) > 0.9
+    last = max(k for k, v in old13.items() if v >= 0.965)
+    text = (f"seed 13 scores {old13[first]:.2f} from {first} to {last} steps on the study's AVX2 machine and 0 at "
+            f"every evaluation up to 1M steps on an AVX-512 one, and seed 21 does the reverse")
+    assert text in _readme(), text
+
+
+def test_the_readme_names_the_a2c_seeds_that_never_learn_on_each_machine(analyse):
+    roots = {"AVX2": analyse.STUDIES["doorkey-a2c"][0], "AVX-512": analyse.STUDIES["doorkey-a2c-avx512"][0]}
+    never = {}
+    for cpu, root in roots.items():
+        got = analyse.runs(root, "MiniGrid-DoorKey-5x5", "a2c")
+        assert len(got) == 10, cpu
+        never[cpu] = sorted(r.seed for r in got if not r.returns.any())
+    text = (f"{never['AVX2'][0]} and {never['AVX2'][1]} on AVX2, {never['AVX-512'][0]} and {never['AVX-512'][1]} on AVX-512"
+            if all(len(v) == 2 for v in never.values()) else repr(never))
+    assert text in _readme(), text
+    seed123 = next(r for r in analyse.runs(roots["AVX-512"], "MiniGrid-DoorKey-5x5", "a2c") if r.seed == 123)
+    assert seed123.returns.max() > 0.9                  # "rerun on the machine that ran H-A2C it does"
+
+
+def test_the_readme_quotes_the_cpu_time_of_a2c_on_each_machine(analyse):
+    import json
+    med = {}
+    for cpu, study in (("AVX2", "doorkey-a2c"), ("AVX-512", "doorkey-a2c-avx512")):
+        folder = analyse.method_folder(analyse.STUDIES[study][0], "MiniGrid-DoorKey-5x5", "a2c")
+        med[cpu] = np.median([json.loads((d / "summary.json").read_text())["cpu_s"] for d in folder.glob("seed*")])
+    text = (f"a median of {med['AVX-512']:.0f} CPU-seconds for A2C's ten 1M-step DoorKey runs, against "
+            f"{med['AVX2']:.0f} on AVX2")
+    assert text in _readme(), text
