@@ -123,14 +123,36 @@ def left_fraction(folder: Path, budget: int) -> float:
     return min(1.0, max(0.0, 1.0 - step / budget))
 
 
+def finished_siblings(jobs, out, is_done, known: dict) -> dict:
+    """job -> (CPU seconds, steps) for the finished runs in ``out`` of the same (task, method, flags)
+    as a job but with seeds the grid did not ask for (``--seeds 7`` beside a finished seed 0), so that
+    they price the grid's runs too; ``is_done`` tells whether such a run has the job's configuration."""
+    import dataclasses
+    found, seen = {}, set()
+    for j in jobs:
+        parent = Path(j.folder(out)).parent
+        if (parent, j.flags) in seen:
+            continue
+        seen.add((parent, j.flags))
+        for d in sorted(parent.glob("seed*")):
+            if not d.name[4:].isdigit():
+                continue
+            other = dataclasses.replace(j, seed=int(d.name[4:]))
+            if other not in known and other not in found and is_done(other):
+                found[other] = finished_cpu_seconds(d)
+    return found
+
+
 def price(jobs, tasks: dict, out, is_done) -> tuple[dict, dict]:
     """(done, priced).  ``done``: job -> (CPU seconds, steps) of its finished run, or None where its
     summary records no CPU time.  ``priced``: job -> (CPU seconds still to run, how it was priced) for
-    the others: at the median rate of the (task, method)'s finished runs where it has any, else by
+    the others: at the median rate of the (task, method)'s finished runs in ``out`` (the grid's own and
+    ``finished_siblings``) where it has any, else by
     speeds.json, times the share a checkpointed run has left; NaN where neither knows the pair or
     the task is not in ``tasks``."""
     done = {j: finished_cpu_seconds(j.folder(out)) for j in jobs if is_done(j)}
-    rates = measured_rates({j: c for j, c in done.items() if c is not None})
+    rates = measured_rates({j: c for j, c in {**finished_siblings(jobs, out, is_done, done), **done}.items()
+                            if c is not None})
     priced = {}
     for j in jobs:
         if j in done or j in priced:

@@ -421,6 +421,8 @@ def test_the_time_limit_prices_each_run_when_it_would_start(tmp_path, monkeypatc
     (folder / "config.json").write_text(json.dumps({"args": args}))
     (folder / "summary.json").write_text(json.dumps({"status": "finished", "budget_used": 50_000, "cpu_s": 720.0}))
     assert math.isclose(fresh.cost_s(jobs[1]), 720.0)
+    alone = grid.TimeLimit(1.0, [jobs[1]], tmp_path)       # a grid of --seeds 7 alone: seed 0's run prices it
+    assert math.isclose(alone.cost_s(jobs[1]), 720.0)
     assert math.isnan(grid.TimeLimit(1.0, [], tmp_path).cost_s(grid.Job("ppo", "NoSuchTask", 0)))
 
 
