@@ -475,18 +475,18 @@ class TimeLimit:
     checkpointed run has left), so each finished run sharpens the estimate of the next; a run that
     nothing prices starts.  Holds only plain data, so that Ray can send it to its workers."""
 
-    def __init__(self, hours: float, jobs: Sequence[Job], out: str | Path, clock=time.time):
+    def __init__(self, hours: float, out: str | Path, clock=time.time):
         self.ends_at = clock() + hours * 3600.0
-        self.jobs, self.out, self.clock = list(jobs), Path(out), clock
+        self.out, self.clock = Path(out), clock
 
     def cost_s(self, job: Job) -> float:
+        """CPU seconds the job still needs; the finished runs of its method in ``out`` give the rate."""
         from protocol import cost
-        same = [j for j in self.jobs if (j.task, j.method) == (job.task, job.method)] or [job]
         try:
             tasks = {job.task: _registry().get_task(job.task)}
         except Exception:                     # unknown task: nothing prices it
             return math.nan
-        _, priced = cost.price(same + [job], tasks, self.out, lambda j: done_status(j, self.out)[0])
+        _, priced = cost.price([job], tasks, self.out, lambda j: done_status(j, self.out)[0])
         return priced.get(job, (math.nan, ""))[0]
 
     def fits(self, job: Job) -> bool:
@@ -653,7 +653,7 @@ def run_grid(jobs: Sequence[Job], out: str | Path, workers: int = 1, backend: st
         else:
             # killed or crashed: run.py continues from the folder's checkpoint if there is one
             todo.append(j)
-    limit = TimeLimit(hours, todo, out) if hours else None
+    limit = TimeLimit(hours, out) if hours else None
     report(f"grid: {len(outcomes) + len(todo)} runs, {len(outcomes)} already finished, {len(todo)} to run "
            f"({backend}, {workers} worker{'s' * (workers != 1)}) -> {out}"
            + (f"; only runs that end within {hours:g} h start" if limit else ""))

@@ -403,7 +403,7 @@ def test_the_time_limit_prices_each_run_when_it_would_start(tmp_path, monkeypatc
     from protocol.grid import flag_values, protocol_jobs
     jobs, _ = protocol_jobs("small", (0, 7, 13), (), ("dqn",), ("CartPole-v1",))
     now = [0.0]
-    limit = grid.TimeLimit(1.0, jobs, tmp_path, clock=lambda: now[0])
+    limit = grid.TimeLimit(1.0, tmp_path, clock=lambda: now[0])
     costs = {0: 3000.0, 7: 3000.0, 13: 500.0}
     monkeypatch.setattr(limit, "cost_s", lambda job: costs.get(job.seed, math.nan))
     assert limit.fits(jobs[0])
@@ -413,7 +413,7 @@ def test_the_time_limit_prices_each_run_when_it_would_start(tmp_path, monkeypatc
     monkeypatch.undo()
     monkeypatch.setattr(cost, "load_speeds", lambda path=cost.SPEEDS: {
         "CartPole-v1|dqn": {"train_cpu_s_per_step": 2e-3, "eval_cpu_s_per_episode": 0.1}})
-    fresh = grid.TimeLimit(1.0, jobs, tmp_path)
+    fresh = grid.TimeLimit(1.0, tmp_path)
     assert math.isclose(fresh.cost_s(jobs[1]), 50_000 * 2e-3 + 21 * 10 * 0.1)   # by speeds.json
     folder = jobs[0].folder(tmp_path)                 # seed 0 finishes meanwhile, at 720 CPU s
     folder.mkdir(parents=True)
@@ -421,9 +421,9 @@ def test_the_time_limit_prices_each_run_when_it_would_start(tmp_path, monkeypatc
     (folder / "config.json").write_text(json.dumps({"args": args}))
     (folder / "summary.json").write_text(json.dumps({"status": "finished", "budget_used": 50_000, "cpu_s": 720.0}))
     assert math.isclose(fresh.cost_s(jobs[1]), 720.0)
-    alone = grid.TimeLimit(1.0, [jobs[1]], tmp_path)       # a grid of --seeds 7 alone: seed 0's run prices it
+    alone = grid.TimeLimit(1.0, tmp_path)                  # priced alone: seed 0's finished run gives the rate
     assert math.isclose(alone.cost_s(jobs[1]), 720.0)
-    assert math.isnan(grid.TimeLimit(1.0, [], tmp_path).cost_s(grid.Job("ppo", "NoSuchTask", 0)))
+    assert math.isnan(grid.TimeLimit(1.0, tmp_path).cost_s(grid.Job("ppo", "NoSuchTask", 0)))
 
 
 def test_paper_protocol_expansion(capsys):
