@@ -7,6 +7,7 @@
     python bench/overhead.py --smoke              # tiny budgets: checks that the script starts
     python bench/overhead.py --paper --pairs 3 --scale 0.5   # the paper pairs only (issue 19's goal)
     python bench/overhead.py --paper --matched    # H-variant at beta0 = lambda = 1e-9: the same play
+    python bench/overhead.py --matched --stub-hook --cases dqn-Pong   # also H with the prior's two calls stubbed
 
 Pairs: dqn/h-dqn, a2c/h-a2c, ppo/h-ppo on CartPole-v1 (no lookahead) and MiniGrid-DoorKey-5x5
 (lookahead: the task's exact model predicts every action's reward, Phi and violation), sac/h-sac on
@@ -40,6 +41,14 @@ and a run with more episodes resets more often).  The "same play" column says wh
 runs ended with the same final evaluation score, which they do when they trained alike.  H-SAC
 cannot be matched this way: its SIR draw picks one of K candidate actions even at beta ~ 0, so it
 plays differently from SAC's single draw (its column says so).
+
+``--stub-hook`` adds a third run to each pair: the H-variant with ``PriorHook.scores`` and
+``observe`` replaced by stubs that return zeros of the right shapes at once (``StubbedHook``).  Its
+ratio to the base ("outside hook %") is what the H-variant's lines outside the prior cost: the
+shaping term, the replay's extra fields, the TD errors and Var Qbar it feeds back.  The rest of the
+end-to-end overhead is the prior's, including what its calls cost the code around them (a call
+that evicts the caches slows the next torch op too), which the "hook %" column cannot see.  With
+zero scores the argmax and the draws are the base's, so use it with ``--matched`` for the same play.
 """
 from __future__ import annotations
 
@@ -117,6 +126,36 @@ class HookClock:
         cls._installed = True
 
 
+class StubbedHook:
+    """While active, ``PriorHook.scores`` returns zeros (HP ``[B, A]`` and h_hat ``[B, A, 4]``, as
+    numpy arrays or tensors, as asked) and ``observe`` does nothing: the H-variant without its prior."""
+
+    def __init__(self):
+        from hp_hr.hooks import PriorHook
+        self.cls, self.zeros = PriorHook, {}
+
+    def _scores(self, hook, obs, advantage, info=None, phi_s=None, candidates=None, update=True, numpy=False):
+        n_act = hook.n_actions if candidates is None else candidates.shape[1]
+        key = (len(obs), n_act, numpy)
+        if key not in self.zeros:
+            hp, h_hat = np.zeros(key[:2]), np.zeros(key[:2] + (4,))
+            if not numpy:
+                import torch
+                hp, h_hat = torch.zeros(key[:2]).to(hook.device), torch.zeros(key[:2] + (4,)).to(hook.device)
+            self.zeros[key] = (hp, h_hat)
+        return self.zeros[key]
+
+    def __enter__(self):
+        self.saved = self.cls.scores, self.cls.observe
+        stub = self
+        self.cls.scores = lambda hook, *a, **kw: stub._scores(hook, *a, **kw)
+        self.cls.observe = lambda hook, *a, **kw: None
+        return self
+
+    def __exit__(self, *exc):
+        self.cls.scores, self.cls.observe = self.saved
+
+
 def profile_h_run(algo: str, env: str, steps: int, extra: list[str], out: str, top: int = 18) -> str:
     """cProfile one H-variant run; the functions of hp_hr/ and algorithms/ by own time."""
     module, args, task = our_run_args(algo, env, 0, steps, extra, out)
@@ -151,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--smoke", action="store_true", help="tiny budgets, one pair: checks the script starts")
     p.add_argument("--matched", action="store_true",
                    help="H-variant at beta0 = lambda = 1e-9: all of HP/HR's code runs, the play stays the base's")
+    p.add_argument("--stub-hook", action="store_true",
+                   help="also time the H-variant with the prior's two calls stubbed: what its other lines cost")
     a = p.parse_args(argv)
     names = list(PAPER_CASES) if a.paper else chosen_cases(p, a.cases, CASES)
     if a.smoke:
@@ -159,7 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     print("# seconds of CPU time of the process (time.process_time, robust to other jobs); wall-clock beside it")
     print(f"{'case':<19} {'lookahead':>9} {'steps':>7} {'base s':>7} {'H s':>7} {'overhead % CPU median [range]':>30}"
           f" {'overhead % wall median [range]':>31} {'hook % median [range]':>22}"
-          + (f" {'same play':>9}" if a.matched else ""))
+          + (f" {'same play':>9}" if a.matched else "")
+          + (f" {'outside hook % median [range]':>30}" if a.stub_hook else ""))
     h_extra = ["--beta0", "1e-9", "--lam", "1e-9"] if a.matched else []
     HookClock.install()
     results = {"machine": m, "cases": {}}
@@ -170,16 +212,20 @@ def main(argv: list[str] | None = None) -> int:
                 steps, extra = smoke_steps, SMOKE_EXTRA.get(algo, [])
             else:
                 steps = max(int(steps * a.scale), 2048 if algo == "ppo" else 1)   # PPO: at least one update
-            base_t, h_t, base_w, h_w, hook_t, same = [], [], [], [], [], []
+            base_t, h_t, base_w, h_w, hook_t, same, stub_t = [], [], [], [], [], [], []
+            sides = ("base", "h", "stub") if a.stub_hook else ("base", "h")
             if not a.smoke:       # not timed: first-call set-up and lazy imports of both sides
                 for algo_name in (algo, "h-" + algo):
                     run_ours(algo_name, env, 0, smoke_steps, SMOKE_EXTRA.get(algo, []), out)
             for pair in range(a.pairs):
                 # A B, then B A: the second run of a pair was measured up to ~9 % faster at equal
                 # work (bench/README.md), so each side goes first in every other pair
-                for side in (("base", "h") if pair % 2 == 0 else ("h", "base")):
+                for side in (sides if pair % 2 == 0 else sides[::-1]):
                     if side == "base":
                         b = run_ours(algo, env, 0, steps, extra, out)
+                    elif side == "stub":
+                        with StubbedHook():
+                            stub_t.append(run_ours("h-" + algo, env, 0, steps, extra + h_extra, out)["cpu_seconds"])
                     else:
                         HookClock.seconds = 0.0
                         h = run_ours("h-" + algo, env, 0, steps, extra + h_extra, out)
@@ -194,12 +240,14 @@ def main(argv: list[str] | None = None) -> int:
             la = "yes" if get_task(env).has_lookahead else "no"
             print(f"{name:<19} {la:>9} {steps:>7,} {np.median(base_t):>7.2f} {np.median(h_t):>7.2f} "
                   f"{median_range(over):>30} {median_range(over_w):>31} {median_range(hook):>22}"
-                  + (f" {sum(same):>4} of {len(same)}" if a.matched else ""))
+                  + (f" {sum(same):>4} of {len(same)}" if a.matched else "")
+                  + (f" {median_range(100 * (np.array(stub_t) / np.array(base_t) - 1)):>30}" if a.stub_hook else ""))
             sys.stdout.flush()
             results["cases"][name] = {"steps": steps, "lookahead": la, "base_cpu_s": base_t, "h_cpu_s": h_t,
                                       "base_wall_s": base_w, "h_wall_s": h_w, "overhead_cpu_pct": over.tolist(),
                                       "overhead_wall_pct": over_w.tolist(), "hook_cpu_s": hook_t,
-                                      "hook_pct": hook.tolist(), "matched": a.matched, "same_play": same}
+                                      "hook_pct": hook.tolist(), "matched": a.matched, "same_play": same,
+                                      "stub_cpu_s": stub_t}
             if a.profile:
                 print(profile_h_run("h-" + algo, env, steps, extra, out))
     paper = [n for n in names if n in PAPER_CASES]

@@ -15,8 +15,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 HAS_SB3 = importlib.util.find_spec("stable_baselines3") is not None
 
 
-def run_script(name: str) -> str:
-    proc = subprocess.run([sys.executable, os.path.join(ROOT, "bench", name), "--smoke"], cwd=ROOT,
+def run_script(name: str, *extra: str) -> str:
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "bench", name), "--smoke", *extra], cwd=ROOT,
                           capture_output=True, text=True, timeout=300,
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -42,6 +42,42 @@ def test_overhead_smoke_prints_every_pair_without_lookahead():
     rows = table_rows(run_script("overhead.py"))
     assert [r[0] for r in rows] == ["dqn-CartPole", "a2c-CartPole", "ppo-CartPole", "sac-Pendulum"]
     assert all(r[1] == "no" and float(r[3]) > 0 and float(r[4]) > 0 for r in rows)
+
+
+def test_overhead_stub_hook_adds_the_outside_hook_column():
+    rows = table_rows(run_script("overhead.py", "--matched", "--stub-hook"))
+    assert [r[0] for r in rows] == ["dqn-CartPole", "a2c-CartPole", "ppo-CartPole", "sac-Pendulum"]
+    # ... "same play" (n of n), then the outside-hook median [range]: one pair, so min = median = max
+    for r in rows:
+        med, lo, hi = float(r[-3]), float(r[-2].strip("[,")), float(r[-1].strip("]"))
+        assert med == lo == hi and r[-5] == "of"
+
+
+def test_stubbed_hook_returns_zeros_and_restores_the_prior():
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    from types import SimpleNamespace
+
+    import numpy as np
+    import torch
+    from gymnasium import spaces
+    from overhead import StubbedHook
+
+    from hp_hr.hooks import PriorHook
+    hook = PriorHook(SimpleNamespace(weights_v=(0.25,) * 4, eta=1.0, kappa=0.5, seed=0),
+                     spaces.Box(-1, 1, (4,), np.float32), spaces.Discrete(3), memory_size=2 ** 10)
+    obs = np.linspace(-1, 1, 8, dtype=np.float32).reshape(2, 4)
+    feed = (obs, np.array([0, 2]), np.array([0.5, -1.0]), np.ones(2), np.zeros(2), np.ones(2), np.zeros(2))
+    original = PriorHook.scores, PriorHook.observe
+    with StubbedHook():
+        hp, h_hat = hook.scores(obs, None, numpy=True)
+        assert hp.shape == (2, 3) and h_hat.shape == (2, 3, 4) and not hp.any() and not h_hat.any()
+        hp_t, _ = hook.scores(obs, None)
+        assert isinstance(hp_t, torch.Tensor) and hp_t.shape == (2, 3)
+        hook.observe(*feed)
+        assert not hook.memory.table.any()                   # nothing reached the memory
+    assert (PriorHook.scores, PriorHook.observe) == original
+    hook.observe(*feed)
+    assert hook.memory.table.any()                           # the real observe again
 
 
 @pytest.mark.skipif(not HAS_SB3, reason="stable-baselines3 is a benchmark-only dependency (requirements-bench.txt)")
