@@ -153,6 +153,17 @@ QUOTES = [
     ("pendulum-sac", "h-sac", lambda r: f"{r['final']:.1f} ± {r['final_sd']:.1f} for H-SAC"),
     ("pendulum-sac", "sac", lambda r: f"{r['final']:.1f} ± {r['final_sd']:.1f} for SAC"),
     ("pendulum-sac", "h-sac", lambda r: f"(Welch p = {r['p_final']:.2f}). At"),
+    ("sokoban-ppo", "h-ppo", lambda r: f"80% of PPO's gain from -5.93 to its plateau of -0.65) at a median of {r['steps80']:.0f} steps"),
+    ("sokoban-ppo", "ppo", lambda r: f"and PPO's at {r['steps80']:.0f}: 4.4% sooner"),
+    ("sokoban-ppo", "h-ppo", lambda r: f"All {'ten' if r['crossed'] == 10 else r['crossed']} H-PPO seeds cross the mark"),
+    ("sokoban-ppo", "ppo", lambda r: f"and {r['crossed']} of PPO's."),
+    ("sokoban-ppo", "h-ppo", lambda r: f"H-PPO ends at {r['final']:.2f} ± {r['final_sd']:.2f} against"),
+    ("sokoban-ppo", "ppo", lambda r: f"against {r['final']:.2f} ± {r['final_sd']:.2f} (Welch p"),
+    ("sokoban-ppo", "h-ppo", lambda r: f"(Welch p = {r['p_final']:.2f})"),
+    ("sokoban-ppo", "h-ppo", lambda r: f"{r['kl'][0]:.4f} nats per decision before 1/3 of the budget, "
+                                       f"{r['kl'][1]:.4f} up to the anneal and {r['kl'][2]:.4f} during it"),
+    ("sokoban-ppo", "h-ppo", lambda r: f"goes from {r['before']:.2f} at 50-65% of the budget to {r['after']:.2f} at 85-100%"),
+    ("sokoban-ppo", "ppo", lambda r: f"PPO's from {r['before']:.2f} to {r['after']:.2f}."),
 ]
 
 
@@ -190,15 +201,18 @@ def test_the_quick_start_quotes_the_spread_of_h_a2c_s_final_scores(analyse):
 @pytest.mark.parametrize("study,words", [
     ("doorkey-a2c-150k", "{pct}% more likely: pi'(a|s) / pi(a|s) = {at:.3f} over the {n} audited decisions after "
                          "which has_key or door_unlocked rose, and {other:.4f} over all the others"),
-    ("doorkey-a2c", "{pct}% more likely (pi'/pi = {at:.3f} over the {n} audited decisions that did it)")])
+    ("doorkey-a2c", "{pct}% more likely (pi'/pi = {at:.3f} over the {n} audited decisions that did it)"),
+    ("sokoban-ppo", "{pct}% more likely (pi'/pi = {at:.3f} over the {n} audited decisions after which "
+                    "boxes_on_goals rose, and {other:.4f} over all the others)")])
 def test_the_readme_quotes_the_prior_s_push_on_the_subgoal_acts(analyse, study, words):
-    n, at_event, elsewhere = analyse.subgoal_push(study, write=False)["h-a2c"]
+    n, at_event, elsewhere = analyse.subgoal_push(study, write=False)[analyse.STUDIES[study][3][0]]
     text = words.format(pct=f"{100 * (at_event - 1):.1f}", at=at_event, n=n, other=elsewhere)
     assert text in _readme(), f"README no longer says {text!r}: python results/diagnosis/analyse.py {study}"
 
 
 @pytest.mark.parametrize("study,text", [("lunarlander-ppo", "0.0025 of |r| per audited step"),
-                                        ("doorkey-ppo", "on DoorKey it is 1.0409")])
+                                        ("doorkey-ppo", "on DoorKey it is 1.0409"),
+                                        ("sokoban-ppo", "0.0451 of |r| per audited step")])
 def test_the_readme_quotes_the_shaping_scale_of_the_committed_audit(analyse, study, text):
     roots, task, _, methods = analyse.STUDIES[study]
     got = analyse.shaping_scale(roots, task, methods[0])

@@ -56,6 +56,7 @@ STUDIES = {
     "doorkey-a2c": (ROOT / "results" / "small", "MiniGrid-DoorKey-5x5", "a2c", ("h-a2c",)),
     "doorkey-a2c-150k": (HERE / "doorkey-a2c-150k", "MiniGrid-DoorKey-5x5", "a2c",
                          ("h-a2c", "h-a2c+hp-only", "h-a2c+hr-only")),
+    "sokoban-ppo": (ROOT / "results" / "small", "Sokoban-7x7", "ppo", ("h-ppo",)),
     # A2C's ten 1M seeds rerun on the AVX-512 machine that ran H-A2C's (the bundle's A2C ran on AVX2)
     "doorkey-a2c-avx512": ((HERE / "doorkey-a2c-avx512", ROOT / "results" / "small"), "MiniGrid-DoorKey-5x5", "a2c",
                            ("h-a2c",)),
@@ -65,8 +66,10 @@ STUDIES = {
 #: (here the 1M-step pair's, where A2C does learn)
 MARK_FROM = {"doorkey-a2c-150k": "doorkey-a2c", "doorkey-a2c-avx512": "doorkey-a2c"}
 #: studies whose audit trails are read for the prior's push on the acts that reach a subgoal: the
-#: predicates whose rise marks one (DoorKey: picking up the key, unlocking the door)
-SUBGOALS = {"doorkey-a2c-150k": ("has_key", "door_unlocked"), "doorkey-a2c": ("has_key", "door_unlocked")}
+#: predicates whose rise marks one (DoorKey: picking up the key, unlocking the door; Sokoban: a box
+#: pushed onto a goal)
+SUBGOALS = {"doorkey-a2c-150k": ("has_key", "door_unlocked"), "doorkey-a2c": ("has_key", "door_unlocked"),
+            "sokoban-ppo": ("boxes_on_goals",)}
 PHASES = ((0.0, 1 / 3), (1 / 3, 0.65), (0.65, 1.0 + 1e-9))
 #: train.csv's estimate of KL(pi' || pi_theta): the discrete learners' exact one, H-SAC's from its
 #: SIR pick over the K candidates (hp_hr/sir.py)
