@@ -147,12 +147,18 @@ def price(jobs, tasks: dict, out, is_done) -> tuple[dict, dict]:
     """(done, priced).  ``done``: job -> (CPU seconds, steps) of its finished run, or None where its
     summary records no CPU time.  ``priced``: job -> (CPU seconds still to run, how it was priced) for
     the others: at the median rate of the (task, method)'s finished runs in ``out`` (the grid's own and
-    ``finished_siblings``) where it has any, else by
-    speeds.json, times the share a checkpointed run has left; NaN where neither knows the pair or
-    the task is not in ``tasks``."""
+    ``finished_siblings``) where it has any; else by speeds.json, scaled where other methods of the
+    task have finished runs by their median ratio of measured to speeds.json CPU time (the machine
+    the study runs on may be several times faster or slower than the one speeds.json was measured
+    on); times the share a checkpointed run has left; NaN where neither knows the pair or the task
+    is not in ``tasks``."""
     done = {j: finished_cpu_seconds(j.folder(out)) for j in jobs if is_done(j)}
-    rates = measured_rates({j: c for j, c in {**finished_siblings(jobs, out, is_done, done), **done}.items()
-                            if c is not None})
+    measured = {j: c for j, c in {**finished_siblings(jobs, out, is_done, done), **done}.items() if c is not None}
+    rates = measured_rates(measured)
+    ratios: dict[str, list[float]] = {}          # task -> measured / speeds.json CPU time of its finished runs
+    for j, est in estimate([j for j in measured if j.task in tasks], tasks):
+        if est > 0:
+            ratios.setdefault(j.task, []).append(measured[j][0] / est)
     priced = {}
     for j in jobs:
         if j in done or j in priced:
@@ -167,6 +173,11 @@ def price(jobs, tasks: dict, out, is_done) -> tuple[dict, dict]:
         if rate is not None:
             cpu_s = rate[0] * budget
             how.append(f"rate of {rate[1]} finished run{'s' * (rate[1] != 1)}")
+        elif ratios.get(j.task):
+            r = statistics.median(ratios[j.task])
+            cpu_s *= r
+            n = len(ratios[j.task])
+            how.append(f"speeds.json x {r:.2f}, the ratio of {n} finished run{'s' * (n != 1)} of the task")
         left = 1.0 if "--fresh" in j.flags else left_fraction(j.folder(out), budget)   # --fresh: from scratch
         if left < 1:
             cpu_s *= left

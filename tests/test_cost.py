@@ -114,3 +114,32 @@ def test_an_interrupted_run_is_priced_by_the_share_it_has_left(tmp_path, monkeyp
     assert math.isclose(priced[jobs[0]][0], 0.75 * full) and priced[jobs[0]][1] == "25% done"
     assert math.isclose(priced[jobs[1]][0], full) and priced[jobs[1]][1] == ""
     assert math.isclose(priced[refresh][0], full)
+
+
+def test_a_method_without_finished_runs_is_priced_by_the_task_s_measured_to_estimated_ratio(tmp_path, monkeypatch):
+    """No finished run of h-dqn yet, but dqn's seed 0 took 6x what speeds.json says (another machine):
+    h-dqn's runs are priced at speeds.json's estimate times that ratio; a task with no finished run
+    keeps speeds.json's estimate as it is."""
+    import json
+    from predicates import registry
+    from protocol.grid import flag_values, protocol_jobs
+    speed = {"train_cpu_s_per_step": 2e-3, "eval_cpu_s_per_episode": 0.1}
+    monkeypatch.setattr(cost, "load_speeds", lambda path=cost.SPEEDS: {
+        "CartPole-v1|dqn": speed, "CartPole-v1|h-dqn": {**speed, "train_cpu_s_per_step": 3e-3},
+        "Pendulum-v1|sac": speed})
+    tasks = {t: registry.get_task(t) for t in ("CartPole-v1", "Pendulum-v1")}
+    jobs, _ = protocol_jobs("small", (0,), (), ("dqn", "h-dqn", "sac"), tuple(tasks))
+    base = next(j for j in jobs if j.method == "dqn")
+    h = next(j for j in jobs if j.method == "h-dqn")
+    sac = next(j for j in jobs if j.method == "sac")
+    (base_est, h_est, sac_est), = [[e for _, e in cost.estimate([base, h, sac], tasks)]]
+    folder = base.folder(tmp_path)
+    folder.mkdir(parents=True)
+    args = {"algo": base.algo, "env": base.task, "seed": 0, "tag": base.tag, **flag_values(base.flags)}
+    (folder / "config.json").write_text(json.dumps({"args": args}))
+    (folder / "summary.json").write_text(json.dumps({"status": "finished", "budget_used": 50_000,
+                                                     "cpu_s": 6 * base_est}))
+    done, priced = cost.price([base, h, sac], tasks, tmp_path, lambda j: j == base)
+    assert math.isclose(done[base][0], 6 * base_est)
+    assert math.isclose(priced[h][0], 6 * h_est) and priced[h][1].startswith("speeds.json x 6.00")
+    assert math.isclose(priced[sac][0], sac_est) and priced[sac][1] == ""
