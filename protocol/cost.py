@@ -143,22 +143,37 @@ def finished_siblings(jobs, out, is_done, known: dict) -> dict:
     return found
 
 
+def machine_ratios(out, tasks, speeds: dict | None = None) -> dict[str, list[float]]:
+    """task -> measured / speeds.json CPU time of each finished run in ``out/<task>/``, whatever its
+    method (its config.json says which algorithm, budget and evaluations speeds.json would price):
+    how much faster or slower the study's machine is than the one speeds.json was measured on."""
+    speeds = load_speeds() if speeds is None else speeds
+    ratios: dict[str, list[float]] = {}
+    for task in tasks:
+        for folder in sorted(Path(out, task).glob("*/seed*")):
+            got = finished_cpu_seconds(folder)
+            try:
+                args = json.loads((folder / "config.json").read_text())["args"]
+                est = run_cpu_seconds(speeds.get(f"{task}|{args['algo']}"), int(args["total_steps"]),
+                                      int(args["eval_every"]), int(args["eval_episodes"]))
+            except (OSError, ValueError, KeyError, TypeError):
+                continue
+            if got is not None and est > 0:
+                ratios.setdefault(task, []).append(got[0] / est)
+    return ratios
+
+
 def price(jobs, tasks: dict, out, is_done) -> tuple[dict, dict]:
     """(done, priced).  ``done``: job -> (CPU seconds, steps) of its finished run, or None where its
     summary records no CPU time.  ``priced``: job -> (CPU seconds still to run, how it was priced) for
     the others: at the median rate of the (task, method)'s finished runs in ``out`` (the grid's own and
-    ``finished_siblings``) where it has any; else by speeds.json, scaled where other methods of the
-    task have finished runs by their median ratio of measured to speeds.json CPU time (the machine
-    the study runs on may be several times faster or slower than the one speeds.json was measured
-    on); times the share a checkpointed run has left; NaN where neither knows the pair or the task
+    ``finished_siblings``) where it has any; else by speeds.json, scaled where the task has finished
+    runs in ``out`` by their median ``machine_ratios``; times the share a checkpointed run has left; NaN where neither knows the pair or the task
     is not in ``tasks``."""
     done = {j: finished_cpu_seconds(j.folder(out)) for j in jobs if is_done(j)}
     measured = {j: c for j, c in {**finished_siblings(jobs, out, is_done, done), **done}.items() if c is not None}
     rates = measured_rates(measured)
-    ratios: dict[str, list[float]] = {}          # task -> measured / speeds.json CPU time of its finished runs
-    for j, est in estimate([j for j in measured if j.task in tasks], tasks):
-        if est > 0:
-            ratios.setdefault(j.task, []).append(measured[j][0] / est)
+    ratios = machine_ratios(out, {j.task for j in jobs if j.task in tasks and (j.task, j.method) not in rates})
     priced = {}
     for j in jobs:
         if j in done or j in priced:

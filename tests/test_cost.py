@@ -143,3 +143,6 @@ def test_a_method_without_finished_runs_is_priced_by_the_task_s_measured_to_esti
     assert math.isclose(done[base][0], 6 * base_est)
     assert math.isclose(priced[h][0], 6 * h_est) and priced[h][1].startswith("speeds.json x 6.00")
     assert math.isclose(priced[sac][0], sac_est) and priced[sac][1] == ""
+    # --hours prices each job alone (grid.TimeLimit): the ratio comes from the folder, not the job list
+    from protocol.grid import TimeLimit
+    assert math.isclose(TimeLimit(1.0, tmp_path).cost_s(h), 6 * h_est)
