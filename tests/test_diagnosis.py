@@ -164,6 +164,13 @@ QUOTES = [
                                        f"{r['kl'][1]:.4f} up to the anneal and {r['kl'][2]:.4f} during it"),
     ("sokoban-ppo", "h-ppo", lambda r: f"goes from {r['before']:.2f} at 50-65% of the budget to {r['after']:.2f} at 85-100%"),
     ("sokoban-ppo", "ppo", lambda r: f"PPO's from {r['before']:.2f} to {r['after']:.2f}."),
+    ("sokoban-ppo", "h-ppo+hp-only", lambda r: f"reaches the mark at a median of {r['steps80']:.0f} steps, 1.2% sooner"),
+    ("sokoban-ppo", "h-ppo+hp-only", lambda r: f"with {r['crossed']} of {r['n']} seeds crossing it, and ends at "
+                                               f"{r['final']:.2f} ± {r['final_sd']:.2f} (Welch p = {r['p_final']:.2f} "
+                                               f"against PPO)"),
+    ("sokoban-ppo", "pbrs-ppo", lambda r: f"reaches it at {r['steps80']:.0f} steps, 0.4% later, with all "
+                                          f"{'ten' if r['crossed'] == r['n'] == 10 else r['crossed']} crossing"),
+    ("sokoban-ppo", "pbrs-ppo", lambda r: f"ends at {r['final']:.2f} ± {r['final_sd']:.2f} (p = {r['p_final']:.2f})"),
 ]
 
 
@@ -395,3 +402,20 @@ def test_the_readme_quotes_the_cpu_time_of_a2c_on_each_machine(analyse):
     text = (f"a median of {med['AVX-512']:.0f} CPU-seconds for A2C's ten 1M-step DoorKey runs, against "
             f"{med['AVX2']:.0f} on AVX2")
     assert text in _readme(), text
+
+
+def test_the_readme_quotes_sokoban_s_ablation_against_ppo(analyse):
+    """The per-cent changes of the Sokoban bullet, and the differences of the final means it names."""
+    _, rows = analyse.summarise("sokoban-ppo", write=False)
+    r = {row["method"]: row for row in rows}
+    ppo = r["ppo"]["steps80"]
+    hp, hr = (100 * (ppo - r[m]["steps80"]) / ppo for m in ("h-ppo+hp-only", "pbrs-ppo"))
+    text = _readme()
+    assert f"{abs(hp):.1f}% {'sooner' if hp > 0 else 'later'} than PPO" in text
+    assert f"{abs(hr):.1f}% {'sooner' if hr > 0 else 'later'}, with all" in text
+    lead = r["h-ppo"]["final"] - r["ppo"]["final"]
+    widest = max(abs(r[a]["final"] - r[b]["final"]) for a in r for b in r)
+    assert widest == pytest.approx(r["h-ppo"]["final"] - r["h-ppo+hp-only"]["final"])
+    assert f"(4.4% sooner, {lead:.2f} higher)" in text
+    assert f"twice the largest difference between their means ({widest:.2f}, H-PPO against HP only)" in text
+    assert 1.5 < np.mean([r[m]["final_sd"] for m in r]) / widest < 2.5      # "twice"

@@ -56,7 +56,7 @@ STUDIES = {
     "doorkey-a2c": (ROOT / "results" / "small", "MiniGrid-DoorKey-5x5", "a2c", ("h-a2c",)),
     "doorkey-a2c-150k": (HERE / "doorkey-a2c-150k", "MiniGrid-DoorKey-5x5", "a2c",
                          ("h-a2c", "h-a2c+hp-only", "h-a2c+hr-only")),
-    "sokoban-ppo": (ROOT / "results" / "small", "Sokoban-7x7", "ppo", ("h-ppo",)),
+    "sokoban-ppo": (ROOT / "results" / "small", "Sokoban-7x7", "ppo", ("h-ppo", "h-ppo+hp-only", "pbrs-ppo")),
     # A2C's ten 1M seeds rerun on the AVX-512 machine that ran H-A2C's (the bundle's A2C ran on AVX2)
     "doorkey-a2c-avx512": ((HERE / "doorkey-a2c-avx512", ROOT / "results" / "small"), "MiniGrid-DoorKey-5x5", "a2c",
                            ("h-a2c",)),
