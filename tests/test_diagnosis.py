@@ -164,6 +164,19 @@ QUOTES = [
                                        f"{r['kl'][1]:.4f} up to the anneal and {r['kl'][2]:.4f} during it"),
     ("sokoban-ppo", "h-ppo", lambda r: f"goes from {r['before']:.2f} at 50-65% of the budget to {r['after']:.2f} at 85-100%"),
     ("sokoban-ppo", "ppo", lambda r: f"PPO's from {r['before']:.2f} to {r['after']:.2f}."),
+    ("lunarlander-grids", "ppo", lambda r: f"PPO reaches it at a median of {r['steps80']:.0f} steps"),
+    ("lunarlander-grids", "h-ppo", lambda r: f"H-PPO at {r['steps80']:.0f} (Welch p = {r['p_steps']:.2f})"),
+    ("lunarlander-grids", "h-ppo+beta1", lambda r: f"range from {r['steps80']:.0f} steps (beta0 = 1)"),
+    ("lunarlander-grids", "h-ppo+beta0.25", lambda r: f"to {r['steps80']:.0f} (beta0 = 0.25)"),
+    ("lunarlander-grids", "h-ppo+beta0.25", lambda r: f"grows from {r['kl'][0]:.4f} nats per decision at beta0 = 0.25"),
+    ("lunarlander-grids", "h-ppo+beta1", lambda r: f"to {r['kl'][0]:.4f} at beta0 = 1"),
+    ("lunarlander-grids", "h-ppo+lam0.25", lambda r: f"ends at {r['final']:.0f} ± {r['final_sd']:.0f} with lambda = 0.25"),
+    ("lunarlander-grids", "h-ppo+lam1", lambda r: f"at {r['final']:.0f} ± {r['final_sd']:.0f} with lambda = 1, where PPO"),
+    ("lunarlander-grids", "h-ppo+lam1", lambda r: f"(Welch p = {r['p_final']:.2f}). Over the 20 runs"),
+    ("lunarlander-grids", "ppo", lambda r: f"where PPO ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
+    ("lunarlander-grids", "h-ppo+drop-bheda", lambda r: f"only {r['ends_above']} of the {r['n']} seeds end above the "
+                                                        f"mark ({r['final']:.0f} ± {r['final_sd']:.0f})"),
+    ("lunarlander-grids", "h-ppo+drop-bheda", lambda r: f"Its p against PPO is {r['p_final']:.2f}."),
     ("sokoban-ppo", "h-ppo+hp-only", lambda r: f"reaches the mark at a median of {r['steps80']:.0f} steps, 1.2% sooner"),
     ("sokoban-ppo", "h-ppo+hp-only", lambda r: f"with {r['crossed']} of {r['n']} seeds crossing it, and ends at "
                                                f"{r['final']:.2f} ± {r['final_sd']:.2f} (Welch p = {r['p_final']:.2f} "
@@ -419,3 +432,53 @@ def test_the_readme_quotes_sokoban_s_ablation_against_ppo(analyse):
     assert f"(4.4% sooner, {lead:.2f} higher)" in text
     assert f"twice the largest difference between their means ({widest:.2f}, H-PPO against HP only)" in text
     assert 1.5 < np.mean([r[m]["final_sd"] for m in r]) / widest < 2.5      # "twice"
+
+
+def test_the_grid_trend_ranks_the_runs_of_one_axis_against_its_values(analyse, monkeypatch):
+    """grid_trend takes the runs that differ from the full H-variant in one axis only: a dropped
+    component, the other axis moved, or a grid value repeating the default (lam0.5 = h-ppo) are
+    left out, and Spearman's rho of an ordered toy grid is exactly -1 (steps) and +1 (final)."""
+    from types import SimpleNamespace
+
+    def run(beta0, lam, cross_at, final, drop="", seed=0):
+        returns = [0.0] * cross_at + [10.0 + final] * (8 - cross_at)
+        r = _run(returns)
+        r.seed = seed
+        r.config = {"args": {"beta0": beta0, "lam": lam, "drop": drop}}
+        return r
+
+    by_method = {"h-x": [run(0.6, 0.5, 3, 2.0)], "h-x+beta0.25": [run(0.25, 0.5, 5, 0.0)],
+                 "h-x+beta1": [run(1.0, 0.5, 1, 4.0)], "h-x+lam0.5": [run(0.6, 0.5, 7, -9.0)],   # repeats h-x
+                 "h-x+lam1": [run(0.6, 1.0, 2, 0.0)], "h-x+drop-sama": [run(0.6, 0.5, 7, -9.0, "sama", seed=1)],
+                 "h-x+beta0.5": [run(0.5, 1.0, 7, -9.0)]}                                   # lam moved too
+    monkeypatch.setitem(analyse.STUDIES, "t", (Path("."), "T", "x", tuple(by_method)))
+    monkeypatch.setattr(analyse, "runs", lambda root, task, m: by_method.get(m, []))
+    monkeypatch.setattr(analyse, "summarise", lambda name, write=True: (SimpleNamespace(value=5.0), []))
+    got = analyse.grid_trend("t")
+    assert list(got) == ["beta0"]                         # lam has two values only (0.5, 1): left out
+    n, k, rho_steps, _, rho_final, _ = got["beta0"]
+    assert (n, k) == (3, 3) and rho_steps == pytest.approx(-1.0) and rho_final == pytest.approx(1.0)
+
+
+def test_the_readme_quotes_lunarlander_s_grids(analyse):
+    """The grid bullet: the trends and their Holm correction, the range of the settings, and the
+    claims made of all of them (no Welch p below 0.05; drop-bheda alone held only at the budget)."""
+    from protocol import stats as st
+    t = analyse.grid_trend("lunarlander-grids")
+    text = _readme()
+    n, _, rho_s, p_s, rho_f, p_f = t["beta0"]
+    assert (f"Over the {n} runs of the beta0 axis (H-PPO's own runs at 0.6 among them), Spearman's rho of the "
+            f"steps to the mark against beta0 is {rho_s:+.2f} (p = {p_s:.2f}), and of the final score "
+            f"{rho_f:+.2f} (p = {p_f:.2f})").replace("is +", "is ").replace("score +", "score ") in text
+    n, _, rho_s, p_s, rho_f, p_f = t["lam"]
+    assert (f"Over the {n} runs of the lambda axis rho is {rho_f:+.2f} (p = {p_f:.2f}) for the final score and "
+            f"{rho_s:+.2f} (p = {p_s:.2f}) for the steps") in text
+    ps = [v for axis in t.values() for v in (axis[3], axis[5])]
+    assert f"takes it to {min(st.holm(ps)):.2f}: a lead" in text and min(ps) == p_f
+    _, rows = analyse.summarise("lunarlander-grids", write=False)
+    h = [r for r in rows if r["method"] != "ppo"]
+    assert len(h) == 13 and "The thirteen H-PPO settings" in text
+    assert min(r["steps80"] for r in h) == next(r["steps80"] for r in h if r["method"] == "h-ppo+beta1")
+    assert max(r["steps80"] for r in h) == next(r["steps80"] for r in h if r["method"] == "h-ppo+beta0.25")
+    assert all(min(r["p_steps"], r["p_final"]) >= 0.05 for r in h)
+    assert [r["method"] for r in h if r["held"] >= 500_000] == ["h-ppo+drop-bheda"]

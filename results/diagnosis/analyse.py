@@ -57,6 +57,12 @@ STUDIES = {
     "doorkey-a2c-150k": (HERE / "doorkey-a2c-150k", "MiniGrid-DoorKey-5x5", "a2c",
                          ("h-a2c", "h-a2c+hp-only", "h-a2c+hr-only")),
     "sokoban-ppo": (ROOT / "results" / "small", "Sokoban-7x7", "ppo", ("h-ppo", "h-ppo+hp-only", "pbrs-ppo")),
+    # H-PPO's beta0 and lambda grids and its component drops (--ablation beta-grid,lambda-grid,drops),
+    # five seeds each beside PPO and H-PPO, all on one AVX-512 machine, with the study's flags
+    "lunarlander-grids": (HERE / "lunarlander-grids", "LunarLander-v2", "ppo",
+                          ("h-ppo",) + tuple(f"h-ppo+{t}" for t in ("beta0.25", "beta0.5", "beta0.75", "beta1", "lam0.25",
+                                                                   "lam0.5", "lam0.75", "lam1", "drop-sama", "drop-dana",
+                                                                   "drop-bheda", "drop-danda"))),
     # A2C's ten 1M seeds rerun on the AVX-512 machine that ran H-A2C's (the bundle's A2C ran on AVX2)
     "doorkey-a2c-avx512": ((HERE / "doorkey-a2c-avx512", ROOT / "results" / "small"), "MiniGrid-DoorKey-5x5", "a2c",
                            ("h-a2c",)),
@@ -279,6 +285,37 @@ def summarise(name: str, write: bool = True) -> tuple[ep.Threshold | None, list[
     return thr, rows
 
 
+def grid_trend(name: str) -> dict[str, tuple[int, int, float, float, float, float]]:
+    """axis ("beta0", "lam") -> (runs, distinct values, Spearman's rho and p of steps to the mark against
+    the axis' value, the same for the final score), over the study's runs that differ from its full
+    H-variant only in that axis (--ablation beta-grid / lambda-grid, with the full H-variant itself
+    at its default value, once, where a grid value repeats it); axes with fewer than three values
+    are left out."""
+    root, task, base, methods = STUDIES[name]
+    thr, _ = summarise(name, write=False)
+    full = runs(root, task, methods[0])
+    if thr is None or not full:
+        return {}
+    default = full[0].config.get("args", {})
+    out = {}
+    for axis, other in (("beta0", "lam"), ("lam", "beta0")):
+        points, seen = [], set()
+        for m in methods:
+            for r in runs(root, task, m):
+                a = r.config.get("args", {})
+                if a.get("drop") or a.get(other) != default.get(other) or (a.get(axis), r.seed) in seen:
+                    continue
+                seen.add((a.get(axis), r.seed))
+                points.append((float(a[axis]), ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0],
+                               ep.final_score(r.returns)))
+        x = np.array(points)
+        if len(x) and len(set(x[:, 0])) >= 3:
+            st, fi = stats.spearmanr(x[:, 0], x[:, 1]), stats.spearmanr(x[:, 0], x[:, 2])
+            out[axis] = (len(x), len(set(x[:, 0])), float(st.statistic), float(st.pvalue),
+                         float(fi.statistic), float(fi.pvalue))
+    return out
+
+
 def analyse(name: str) -> None:
     root, task, base, _ = STUDIES[name]
     thr, rows = summarise(name)
@@ -313,6 +350,9 @@ def analyse(name: str) -> None:
     for m, (n, at_event, elsewhere) in (subgoal_push(name).items() if name in SUBGOALS else ()):
         print(f"  {m}: pi'(a|s) / pi(a|s) = {at_event:.3f} on the {n} audited decisions that reached a subgoal "
               f"({', '.join(SUBGOALS[name])} rose), {elsewhere:.4f} on the others")
+    for axis, (n, k, rho_s, p_s, rho_f, p_f) in grid_trend(name).items():
+        print(f"  {axis} grid ({n} runs, {k} values): Spearman's rho against steps to the mark {rho_s:+.2f} "
+              f"(p = {p_s:.2f}), against the final score {rho_f:+.2f} (p = {p_f:.2f})")
     h = STUDIES[name][3][0]
     scale = shaping_scale(root, task, h)
     if scale is not None:
