@@ -291,23 +291,22 @@ def grid_trend(name: str) -> dict[str, tuple[int, int, float, float, float, floa
     H-variant only in that axis (--ablation beta-grid / lambda-grid, with the full H-variant itself
     at its default value, once, where a grid value repeats it); axes with fewer than three values
     are left out."""
-    root, task, base, methods = STUDIES[name]
+    root, task, _, methods = STUDIES[name]
     thr, _ = summarise(name, write=False)
     full = runs(root, task, methods[0])
     if thr is None or not full:
         return {}
-    default = full[0].config.get("args", {})
+    loaded = [(r, r.config.get("args", {})) for r in full + [r for m in methods[1:] for r in runs(root, task, m)]]
+    default = loaded[0][1]
     out = {}
     for axis, other in (("beta0", "lam"), ("lam", "beta0")):
         points, seen = [], set()
-        for m in methods:
-            for r in runs(root, task, m):
-                a = r.config.get("args", {})
-                if a.get("drop") or a.get(other) != default.get(other) or (a.get(axis), r.seed) in seen:
-                    continue
-                seen.add((a.get(axis), r.seed))
-                points.append((float(a[axis]), ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0],
-                               ep.final_score(r.returns)))
+        for r, a in loaded:
+            if a.get("drop") or a.get(other) != default.get(other) or (a.get(axis), r.seed) in seen:
+                continue
+            seen.add((a.get(axis), r.seed))
+            points.append((float(a[axis]), ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0],
+                           ep.final_score(r.returns)))
         x = np.array(points)
         if len(x) and len(set(x[:, 0])) >= 3:
             st, fi = stats.spearmanr(x[:, 0], x[:, 1]), stats.spearmanr(x[:, 0], x[:, 2])
