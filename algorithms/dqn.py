@@ -241,9 +241,8 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
                 q = q_net(to_t(obs)).cpu().numpy()               # Q_theta(s, .)  [N, A]
             hp = h_hat = None
             if use_hp:
-                # HP(s, .) from the sub-scores of Sec. III-A; danda's A_hat = Q - mean_a Q
-                hp, h_hat = hook.scores(obs, q - np.add.reduce(q, axis=1, keepdims=True) / n_act, info, phi_s,
-                                        numpy=True)
+                # HP(s, .) from the sub-scores of Sec. III-A; danda's A_hat = Q - mean_a Q (centre=True)
+                hp, h_hat = hook.scores(obs, q, info, phi_s, numpy=True, centre=True)
             # Alg. 1 l.5-6: heuristic-biased selection (exploratory Boltzmann branch / greedy branch)
             actions, explored = select_actions(q, hp, beta_t, eps, tau, rng)
             if keeper.audit.decision_due(global_step):           # not in Alg. 1: audit the branch that chose
@@ -295,9 +294,10 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
                     if use_hp:
                         # HP memory: the TD errors of this batch, and bheda's Var_a' Qbar(s', a') (0 if absorbing)
                         delta = (y - q_sa.detach()).cpu().numpy()
-                        next_qvar = (next_q.var(dim=1, unbiased=False) * (1.0 - to_t(b.terminated))).cpu().numpy()
+                        next_qvar = next_q.var(dim=1, unbiased=False).cpu().numpy()
                         hook.observe(b.obs, b.actions, delta, b.extras["reward"], b.extras["phi_s"],
-                                     b.extras["phi_next"], b.extras["violation"] > 0.5, next_qvar)
+                                     b.extras["phi_next"], b.extras["violation"] > 0.5, next_qvar,
+                                     absorbing=b.terminated)
 
             # Alg. 1 l.12: periodically Qbar <- Q_theta (every target_update agent steps)
             if global_step // args.target_update > (global_step - N) // args.target_update:

@@ -3,9 +3,11 @@
 It computes what the numpy reference computes (``PriorHook.raw``, ``HeuristicPrior.__call__``,
 ``HashedMemory.update``), with the stages of ``hp_hr/kernels.py``, and hashes each state once:
 
-* **Decisions.**  One BLAS projection for the SimHash bits (the reference's own call), then three
-  compiled calls -- slot hash + table gather + raw sub-scores, the running z-score and the clip --
-  and the reference's ``h_hat @ w``.  Same bits as the reference.
+* **Decisions.**  The cast and scale of the observations into a kept buffer (compiled), one BLAS
+  projection for the SimHash bits into another (the reference's own product), then one compiled
+  call -- DQN's centring of Q where asked, slot hash + table gather + raw sub-scores, the running
+  z-score and the clip -- and the reference's ``h_hat @ w``: four calls where the reference makes
+  about fifty.  Same bits as the reference.
 * **Updates.**  The decisions' codes are kept; when the batch the learner then absorbs is exactly
   the observations it acted on since the last update (A2C's and PPO's rollouts), they are reused
   instead of hashing the batch again.  Replay batches (DQN, SAC) are hashed afresh.
@@ -26,7 +28,7 @@ import numpy as np
 import torch
 
 from hp_hr import kernels
-from hp_hr.subscores import lookahead_from_info
+from hp_hr.subscores import centred_q, lookahead_from_info
 
 _NO_F = np.zeros((1, 1))                  # stand-ins for absent arrays (the kernels take fixed types)
 _NO_B = np.zeros((1, 1), dtype=bool)
@@ -43,6 +45,8 @@ class CompiledPath:
         self.frames = frames
         self.pending: list[tuple[np.ndarray, np.ndarray]] = []     # (obs, codes) of recent decisions
         self._frame_state = None          # (prev frames [B, d], projections [B, bits] float64, ages [B])
+        self._buffers: dict = {}          # (rows, proj) -> (scaled obs [B, d] float32, projections [B, bits])
+        self._scale = np.float32(hook.memory.obs_scale)
 
     # ---- hashing ----------------------------------------------------------------------------
     def projections(self, obs: np.ndarray, decision: bool) -> np.ndarray:
@@ -50,11 +54,15 @@ class CompiledPath:
         each env's carried projection, otherwise ``HashedMemory.codes``'s own float32 product."""
         if self.frames and decision:
             return self._frame_projections(np.ascontiguousarray(obs).reshape(len(obs), -1))
-        mem = self.hook.memory
-        x = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
-        if mem.obs_scale != 1.0:
-            x = x * np.float32(mem.obs_scale)
-        return x @ mem.proj
+        proj = self.hook.memory.proj
+        obs = (obs if isinstance(obs, np.ndarray) else np.asarray(obs)).reshape(len(obs), -1)
+        buf = self._buffers.get(len(obs))
+        if buf is None or buf[2] is not proj:                      # a new batch size, or a loaded memory
+            buf = self._buffers[len(obs)] = (np.empty(obs.shape, np.float32),
+                                             np.empty((len(obs), proj.shape[1]), np.float32), proj)
+        # the reference's float32 cast and scale (compiled), then its BLAS product, into kept buffers
+        # (the projections are read at once, before the next call overwrites them)
+        return np.matmul(kernels.scaled_f32(obs, self._scale, buf[0]), proj, out=buf[1])
 
     def _frame_projections(self, x: np.ndarray) -> np.ndarray:
         """Each env's projection of its frame ``x[b]``: carried forward by the changed pixels
@@ -97,12 +105,17 @@ class CompiledPath:
         return kernels.codes_of(self.projections(obs, decision=False))
 
     # ---- the two entry points ---------------------------------------------------------------
-    def scores(self, obs, advantage, info, phi_s, candidates, update: bool, numpy: bool):
+    def scores(self, obs, advantage, info, phi_s, candidates, update: bool, numpy: bool, centre: bool = False):
         hook = self.hook
         mem, prior, norm = hook.memory, hook.prior, hook.prior.norm
         y = self.projections(obs, decision=True)
         has_adv = advantage is not None
-        adv = np.ascontiguousarray(advantage, dtype=np.float64) if has_adv else _NO_F
+        if centre and not (isinstance(advantage, np.ndarray) and advantage.shape[1] <= kernels.PAIRWISE_MAX):
+            advantage, centre = centred_q(advantage), False        # the reference's centring
+        if centre:
+            adv = advantage                                        # Q itself: the kernel centres it
+        else:
+            adv = np.ascontiguousarray(advantage, dtype=np.float64) if has_adv else _NO_F
         upd = update and not norm.frozen
         if candidates is None:
             la = (None, None, None)
@@ -110,11 +123,11 @@ class CompiledPath:
                 la = lookahead_from_info(info, hook.n_actions, len(obs))
             if la[0] is None:
                 codes, h_hat, norm.count = kernels.decide_discrete(
-                    y, hook._cand_mix, mem.table, mem._size_u64, adv, has_adv, _NO_F, _NO_F, _NO_B, _NO_1, False,
+                    y, hook._cand_mix, mem.table, mem._size_u64, adv, has_adv, centre, _NO_F, _NO_F, _NO_B, _NO_1, False,
                     hook.eta, hook.kappa, norm.mean, norm.var, norm._std, norm.count, norm.eps, prior.clip, upd)
             else:
                 codes, h_hat, norm.count = kernels.decide_discrete(
-                    y, hook._cand_mix, mem.table, mem._size_u64, adv, has_adv, np.ascontiguousarray(la[0]),
+                    y, hook._cand_mix, mem.table, mem._size_u64, adv, has_adv, centre, np.ascontiguousarray(la[0]),
                     np.ascontiguousarray(la[1]), np.ascontiguousarray(la[2]),
                     np.ascontiguousarray(phi_s, dtype=np.float64), True,
                     hook.eta, hook.kappa, norm.mean, norm.var, norm._std, norm.count, norm.eps, prior.clip, upd)
@@ -130,7 +143,7 @@ class CompiledPath:
         return (torch.from_numpy(hp.astype(np.float32)).to(hook.device),
                 torch.from_numpy(h_hat.astype(np.float32)).to(hook.device))
 
-    def observe(self, obs, actions, delta, reward, phi_s, phi_next, violation, next_qvar) -> None:
+    def observe(self, obs, actions, delta, reward, phi_s, phi_next, violation, next_qvar, absorbing=None) -> None:
         mem = self.hook.memory
         codes = self.codes_for_update(obs)
         acts = np.asarray(actions)
@@ -138,7 +151,8 @@ class CompiledPath:
         if not discrete:
             acts = kernels.continuous_mix(np.ascontiguousarray(acts.reshape(len(acts), -1)), mem.action_low,
                                           mem.action_high, mem.action_bins)
-        has_q = next_qvar is not None
-        kernels.update_table(mem.table, mem._size_u64, codes, acts, discrete, np.asarray(delta), np.asarray(reward),
-                             np.asarray(phi_s), np.asarray(phi_next), np.asarray(violation, dtype=np.float64),
-                             np.asarray(next_qvar) if has_q else _NO_1, has_q)
+        has_q, has_abs = next_qvar is not None, next_qvar is not None and absorbing is not None
+        arrays = [a if isinstance(a, np.ndarray) else np.asarray(a) for a in (delta, reward, phi_s, phi_next, violation)]
+        kernels.update_table(mem.table, mem._size_u64, codes, acts, discrete, *arrays,
+                             np.asarray(next_qvar) if has_q else _NO_1, has_q,
+                             np.asarray(absorbing) if has_abs else _NO_1, has_abs)

@@ -25,7 +25,7 @@ from hp_hr import kernels
 from hp_hr.fast import CompiledPath
 from hp_hr.memory import HashedMemory
 from hp_hr.prior import HeuristicPrior
-from hp_hr.subscores import lookahead_from_info, progress_signal, raw_subscores
+from hp_hr.subscores import centred_q, lookahead_from_info, progress_signal, raw_subscores
 
 
 
@@ -70,20 +70,27 @@ class PriorHook:
 
     def scores(self, obs: np.ndarray, advantage: np.ndarray | None, info: dict | None = None,
                phi_s: np.ndarray | None = None, candidates: np.ndarray | None = None,
-               update: bool = True, numpy: bool = False):
+               update: bool = True, numpy: bool = False, centre: bool = False):
         """(HP ``[B, A]``, h_hat ``[B, A, 4]``) as float32 tensors on the learner's device, or with
-        ``numpy`` as float64 arrays."""
+        ``numpy`` as float64 arrays.  ``centre``: ``advantage`` is Q(s, .) ``[B, A]``, and danda's A_hat
+        is Q minus its mean over the actions (``subscores.centred_q``; DQN)."""
         if self.fast is None or (candidates is not None and self.memory.action_low is None):
+            if centre:
+                advantage = centred_q(advantage)
             return self.prior(self.raw(obs, advantage, info, phi_s, candidates), update=update,
                               device=self.device, numpy=numpy)
-        return self.fast.scores(obs, advantage, info, phi_s, candidates, update, numpy)
+        return self.fast.scores(obs, advantage, info, phi_s, candidates, update, numpy, centre)
 
     def observe(self, obs: np.ndarray, actions: np.ndarray, delta: np.ndarray, reward: np.ndarray,
                 phi_s: np.ndarray, phi_next: np.ndarray, violation: np.ndarray,
-                next_qvar: np.ndarray | None = None) -> None:
-        """Feed the memory with transitions and the TD errors the learner computed for them."""
+                next_qvar: np.ndarray | None = None, absorbing: np.ndarray | None = None) -> None:
+        """Feed the memory with transitions and the TD errors the learner computed for them.
+        ``absorbing`` (1.0 where s' is absorbing, as a float array) zeroes bheda's next-state spread
+        ``next_qvar`` there: next_qvar * (1 - absorbing)."""
         if self.fast is not None:
-            return self.fast.observe(obs, actions, delta, reward, phi_s, phi_next, violation, next_qvar)
+            return self.fast.observe(obs, actions, delta, reward, phi_s, phi_next, violation, next_qvar, absorbing)
+        if next_qvar is not None and absorbing is not None:
+            next_qvar = np.asarray(next_qvar) * (1.0 - np.asarray(absorbing))
         self.memory.update(obs, actions, delta, progress_signal(reward, phi_s, phi_next),
                            np.asarray(violation, dtype=np.float64), next_qvar)
 

@@ -6,9 +6,12 @@ and at one env and a cheap decision (DQN, A2C) those calls' fixed cost is most o
 price.  The functions here do the same arithmetic in loops that numba compiles, one call per
 stage:
 
+* ``scaled_f32``      the cast to float32 and the 1/255 scale of a batch before its projection,
+                      written into a buffer the caller keeps;
 * ``codes_of``        the SimHash code of each row from its projection ``x @ proj`` (the projection
                       itself stays numpy's BLAS call, so the rounding of the float32 dot products,
                       and therefore every sign bit, is the reference's);
+* ``centred``         DQN's A_hat = Q - mean_a Q, with numpy's own summation order;
 * ``frame_step``      image frames: each env's projection carried from its last frame to the new
                       one by the changed pixels alone (see ``hp_hr/fast.py``);
 * ``raw_discrete`` / ``raw_per_state``   slot hash, table gather, variance and the four raw
@@ -21,8 +24,11 @@ stage:
 Every operation is the reference's IEEE operation in the reference's order (sums run over the
 rows in input order, as numpy's axis-0 reductions, ``np.bincount`` and this ``einsum`` do; no
 fast-math, no fused multiply-add), so the results are bit for bit the same:
-``tests/test_kernels.py`` checks that on random streams and on real runs.  The weighted sum
-``h_hat @ w`` stays numpy's (its BLAS kernel fixes that order).
+``tests/test_kernels.py`` checks that on random streams and on real runs.  A row sum
+(``np.add.reduce``) is not a plain left-to-right loop in numpy but its pairwise summation, which
+``pairwise_sum`` copies; the tests compare it with numpy's own results, so a numpy that changed its
+order would fail them, not drift.  The weighted sum ``h_hat @ w`` stays numpy's: it goes to BLAS,
+whose order depends on the shapes (a gemv adds the four products in pairs, a dot product in a row).
 
 numba is optional: without it (or with ``HPHR_KERNELS=numpy`` in the environment) the hook runs the
 numpy reference.  Compiled code is cached beside this file (``__pycache__``), so a new process pays
@@ -51,6 +57,62 @@ _SHIFT = np.uint64(31)
 
 def _jit(fn):
     return numba.njit(cache=True, nogil=True)(fn) if AVAILABLE else fn
+
+
+@_jit
+def scaled_f32(x, scale, out):
+    """``out[b, i] = float32(x[b, i]) * scale`` (``scale`` a float32; 1 skips the product): the
+    reference's ``np.asarray(obs, float32) * float32(obs_scale)``, one IEEE product per element,
+    into ``out`` ``[B, d]``, which is returned."""
+    n, d = x.shape
+    for b in range(n):
+        for i in range(d):
+            v = np.float32(x[b, i])
+            out[b, i] = v * scale if scale != 1.0 else v
+    return out
+
+
+#: the longest row ``pairwise_sum`` adds; numpy splits longer ones in halves recursively, which a
+#: cached numba function cannot do (a cached caller of a recursive function crashes on loading)
+PAIRWISE_MAX = 128
+
+
+@_jit
+def pairwise_sum(a, lo, n):
+    """``a[lo:lo + n]`` (n <= ``PAIRWISE_MAX``) summed in numpy's order (its ``pairwise_sum``: a
+    plain loop below 8 terms, else eight interleaved partial sums), in ``a``'s own precision."""
+    res = a[lo] - a[lo]                            # 0 in a's dtype
+    if n < 8:
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    r = a[lo:lo + 8].copy()
+    i = 8
+    while i < n - n % 8:
+        for j in range(8):
+            r[j] += a[lo + i + j]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@_jit
+def centred(q):
+    """``q - np.add.reduce(q, axis=1, keepdims=True) / A`` in ``q``'s precision, as float64 ``[B, A]``
+    (DQN's danda input A_hat = Q - mean_a Q, ``subscores.centred_q``), for A <= ``PAIRWISE_MAX``."""
+    n, n_act = q.shape
+    out = np.empty((n, n_act))
+    for b in range(n):
+        row = q[b].copy()                          # contiguous, whatever q's strides
+        den = np.empty(1, row.dtype)
+        den[0] = n_act                             # the count in q's dtype, as numpy divides by it
+        m = pairwise_sum(row, 0, n_act) / den[0]
+        for a in range(n_act):
+            out[b, a] = row[a] - m
+    return out
 
 
 @_jit
@@ -165,12 +227,14 @@ def raw_per_state(codes, mix, table, size, adv, has_adv, eta, kappa):
 
 
 @_jit
-def decide_discrete(y, cand_mix, table, size, adv, has_adv, la_r, la_phi, la_v, phi_s, has_la, eta, kappa,
+def decide_discrete(y, cand_mix, table, size, adv, has_adv, centre, la_r, la_phi, la_v, phi_s, has_la, eta, kappa,
                     mean, var, std, count, eps, clip, update):
     """One decision, discrete actions: codes from the projections ``y``, raw sub-scores, z-score.
+    ``adv`` is danda's A_hat, or with ``centre`` the Q-values it is centred from (``centred``).
     Returns (codes ``[B]``, h_hat ``[B, A, 4]``, the running count)."""
     codes = codes_of(y)
-    raw = raw_discrete(codes, cand_mix, table, size, adv, has_adv, la_r, la_phi, la_v, phi_s, has_la, eta, kappa)
+    a_hat = centred(adv) if centre else adv.astype(np.float64)
+    raw = raw_discrete(codes, cand_mix, table, size, a_hat, has_adv, la_r, la_phi, la_v, phi_s, has_la, eta, kappa)
     h, count = normalise(raw.reshape(-1, 4), mean, var, std, count, eps, clip, update)
     return codes, h.reshape(raw.shape), count
 
@@ -254,7 +318,7 @@ def normalise(x, mean, var, std, count, eps, clip, update):
 
 @_jit
 def update_table(table, size, codes, actions, discrete, delta, reward, phi_s, phi_next, violation, next_qvar,
-                 has_qvar):
+                 has_qvar, absorbing, has_absorbing):
     """Absorb a batch of transitions into the table (PriorHook.observe -> HashedMemory.update, exactly).
 
     ``codes`` ``[N]`` are the states' SimHash codes; ``actions`` ``[N]`` the discrete actions
@@ -262,7 +326,8 @@ def update_table(table, size, codes, actions, discrete, delta, reward, phi_s, ph
     r + max(Phi(s') - Phi(s), 0) is formed here as ``progress_signal`` forms it (the difference in the
     inputs' own precision).  Per slot, the batch's sums run over the rows in input order (as
     ``np.bincount``); the merge with the slot's old statistics is Chan's.  ``next_qvar`` is read when
-    ``has_qvar`` (else 0)."""
+    ``has_qvar`` (else 0), times 1 - ``absorbing`` in its own precision when ``has_absorbing``
+    (``PriorHook.observe``)."""
     n = codes.shape[0]
     if n == 0:
         return
@@ -275,6 +340,7 @@ def update_table(table, size, codes, actions, discrete, delta, reward, phi_s, ph
         idx[i] = _slot(codes[i] * _MIX, mix, size)
         d = phi_next[i] - phi_s[i]
         progress[i] = float(reward[i]) + (d if (d >= 0.0 or d != d) else 0.0)
+    one = np.ones(1, absorbing.dtype)[0]
     order = np.argsort(idx, kind="mergesort")           # stable: each slot's rows stay in input order
     start = 0
     while start < n:
@@ -291,9 +357,12 @@ def update_table(table, size, codes, actions, discrete, delta, reward, phi_s, ph
             i = order[r]
             sd += float(delta[i])
             sp += progress[i]
-            sv += violation[i]
+            sv += 1.0 * violation[i]                    # bool or float
             if has_qvar:
-                sq += float(next_qvar[i])
+                if has_absorbing:                               # (1 - absorbing) in absorbing's dtype
+                    sq += float(next_qvar[i] * (one - absorbing[i]))
+                else:
+                    sq += float(next_qvar[i])
         mean_d = sd / n_b
         m2_b = 0.0
         for r in range(start, stop):

@@ -80,3 +80,8 @@ def soft_advantage(logits: torch.Tensor) -> torch.Tensor:
     logp = torch.log_softmax(logits, dim=-1)
     entropy = -(logp.exp() * logp).sum(-1, keepdim=True)
     return logp + entropy
+
+
+def centred_q(q: np.ndarray) -> np.ndarray:
+    """DQN's danda input A_hat(s, a) = Q(s, a) - mean_a' Q(s, a'), ``[B, A]`` in Q's precision."""
+    return q - np.add.reduce(q, axis=1, keepdims=True) / q.shape[1]

@@ -185,3 +185,62 @@ def test_incremental_projection_stays_the_projection_of_the_current_frame():
         x[rng.integers(0, 3), rng.integers(0, 2048, size=k)] = rng.integers(0, 256, size=k)
     ages = fast.fast._frame_state[2]
     assert carried > 1000 and ages.max() < 256 and ages.min() >= 0
+
+
+def test_centred_q_sums_each_row_in_numpys_order():
+    """``kernels.centred`` is DQN's A_hat = Q - mean_a Q with numpy's pairwise row sum: the same bits
+    as ``subscores.centred_q`` at every row length up to PAIRWISE_MAX (below 8 terms a plain loop,
+    above eight interleaved sums), in float32 and float64."""
+    from hp_hr.subscores import centred_q
+    rng = np.random.default_rng(4)
+    for n_act in (*range(1, 20), 31, 64, kernels.PAIRWISE_MAX):
+        for dtype in (np.float32, np.float64):
+            q = (rng.normal(size=(5, n_act)) * rng.choice([1.0, 40.0, 1e4], size=(5, 1))).astype(dtype)
+            assert same_bits(np.asarray(centred_q(q), dtype=np.float64), kernels.centred(q)), (n_act, dtype)
+    # a plain left-to-right sum differs from numpy's on 9 terms: the test above can tell them apart
+    q = rng.normal(size=(200, 9)).astype(np.float32) * 100
+    plain = np.array([[sum(row[1:], row[0])] for row in q], dtype=np.float32)
+    assert (plain != np.add.reduce(q, axis=1, keepdims=True)).any()
+
+
+def test_a_dqn_stream_centres_q_and_zeroes_the_spread_of_absorbing_states_on_both_paths():
+    """DQN's calls: ``scores(obs, q, centre=True)`` and ``observe(..., next_qvar, absorbing=t)``.  Both
+    paths give the same bits, and the same as the explicit forms they replace (A_hat = Q - mean Q
+    passed in; next_qvar * (1 - t) passed in); long rows (beyond PAIRWISE_MAX) are centred by numpy.
+    A memory loaded mid-stream (a resumed run) gets its own projections' buffers."""
+    rng = np.random.default_rng(6)
+    obs_space = spaces.Box(0, 255, (16,), np.uint8)
+    for n_act in (6, 9, kernels.PAIRWISE_MAX + 3):
+        ref, fast = pair(obs_space, spaces.Discrete(n_act))
+        explicit, _ = pair(obs_space, spaces.Discrete(n_act))
+        states = rng.integers(0, 256, size=(5, 16), dtype=np.uint8)
+        for t in range(40):
+            obs = states[rng.integers(0, 5, size=1)]
+            q = (rng.normal(size=(1, n_act)) * 20).astype(np.float32)
+            out_r = ref.scores(obs, q, None, None, numpy=True, centre=True)
+            out_f = fast.scores(obs, q, None, None, numpy=True, centre=True)
+            out_e = explicit.scores(obs, q - np.add.reduce(q, axis=1, keepdims=True) / n_act, None, None, numpy=True)
+            assert all(same_bits(a, b) and same_bits(a, c) for a, b, c in zip(out_r, out_f, out_e)), (n_act, t)
+            n = 12
+            idx = rng.integers(0, 5, size=n)
+            qvar = rng.random(n).astype(np.float32) * 3
+            term = (rng.random(n) < 0.4).astype(np.float32)
+            common = (states[idx], rng.integers(0, n_act, size=n), rng.normal(size=n).astype(np.float32),
+                      rng.normal(size=n).astype(np.float32), rng.random(n).astype(np.float32),
+                      rng.random(n).astype(np.float32), rng.random(n) < 0.2)
+            ref.observe(*common, qvar, absorbing=term)
+            fast.observe(*common, qvar, absorbing=term)
+            explicit.observe(*common, qvar * (1.0 - term))
+            assert_same_state(ref, fast)
+            assert_same_state(ref, explicit)
+            if t == 20:
+                fast.memory.load_state_dict(ref.memory.state_dict())     # a new projection array
+        assert (ref.memory.table[5] > 0).any()
+    # absorbing does zero the spread: without it the memory's bheda input differs
+    ref, _ = pair(obs_space, spaces.Discrete(6))
+    plain, _ = pair(obs_space, spaces.Discrete(6))
+    batch = (states[:4], np.arange(4), np.zeros(4, np.float32), np.zeros(4, np.float32), np.zeros(4, np.float32),
+             np.zeros(4, np.float32), np.zeros(4, bool), np.ones(4, np.float32))
+    ref.observe(*batch, absorbing=np.array([1, 0, 1, 0], np.float32))
+    plain.observe(*batch)
+    assert not same_bits(ref.memory.table, plain.memory.table)
