@@ -60,9 +60,10 @@ class CompiledPath:
         if buf is None or buf[2] is not proj:                      # a new batch size, or a loaded memory
             buf = self._buffers[len(obs)] = (np.empty(obs.shape, np.float32),
                                              np.empty((len(obs), proj.shape[1]), np.float32), proj)
-        # the reference's float32 cast and scale (compiled), then its BLAS product, into kept buffers
-        # (the projections are read at once, before the next call overwrites them)
-        return np.matmul(kernels.scaled_f32(obs, self._scale, buf[0]), proj, out=buf[1])
+        # the reference's float32 cast and scale (compiled; float32 observations at scale 1 need
+        # neither), then its BLAS product, into kept buffers (read at once, before the next call)
+        x = obs if obs.dtype == np.float32 and self._scale == 1.0 else kernels.scaled_f32(obs, self._scale, buf[0])
+        return np.matmul(x, proj, out=buf[1])
 
     def _frame_projections(self, x: np.ndarray) -> np.ndarray:
         """Each env's projection of its frame ``x[b]``: carried forward by the changed pixels

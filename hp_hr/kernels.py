@@ -135,13 +135,17 @@ def frame_step(x, proj, prev, y, age, refresh):
     frame ``x[b]`` (uint8, ``[B, d]``) by adding the changed pixels' terms (x_i - prev_i) proj_i.
 
     From one step to the next an env's frame changes in a few pixels, so this costs a fraction of a
-    full projection.  Rows with no frame yet (``age[b] < 0``), with more than a quarter of the frame
-    changed (a new episode), or ``refresh`` steps old are left for a full projection: the returned
-    mask marks them.  ``prev``, ``y`` and ``age`` of the other rows are updated in place."""
+    full projection.  Rows with no frame yet (``age[b] < 0``), with more than an eighth of the frame
+    changed (a new episode; a turn of MiniGrid's egocentric view), or ``refresh`` steps old are left
+    for a full projection: the returned mask marks them.  ``prev``, ``y`` and ``age`` of the other
+    rows are updated in place.  (An eighth, not more: inside an h-a2c DoorKey-8x8 run a call's full
+    projections cost about the same for one row as for several, since streaming the 1.5 MB
+    projection dominates, while the changed pixels' loop grows with their number; a quarter cost
+    286 us per call of 8 envs there, an eighth 231 us.)"""
     n, d = x.shape
     bits = proj.shape[1]
     full = np.zeros(n, np.bool_)
-    changed = np.empty(d // 4 + 1, np.intp)
+    changed = np.empty(d // 8 + 1, np.intp)
     for b in range(n):
         if age[b] < 0 or age[b] >= refresh:
             full[b] = True
