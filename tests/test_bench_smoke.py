@@ -101,3 +101,18 @@ def test_memory_smoke_reports_a_peak_rss():
     rows = table_rows(run_script("memory.py"))
     assert rows and rows[0][0] == "dqn-Pong-RAM-full"
     assert float(rows[0][3].replace(",", "")) > 50          # MiB: python + torch alone exceed this
+
+
+def test_calls_smoke_times_the_hooks_calls_inside_both_runs():
+    out = run_script("calls.py")
+    blocks = out.split("\n\n")[1:]
+    assert [b.split(":")[0].strip() for b in blocks] == ["dqn-CartPole", "a2c-CartPole"]
+    for block, steps in zip(blocks, (300, 400)):
+        rows = {ln[:32].strip(): ln[32:].split() for ln in block.splitlines()[2:]}
+        calls, base, h_call, h_step = rows["PriorHook.scores"]
+        # scores runs once per vector step in the H run only; its cost per step is calls x cost per call
+        assert base == "-" and float(h_call) > 0 and float(calls) > 0
+        assert float(h_step) == pytest.approx(float(calls) * float(h_call), rel=0.02, abs=0.02)
+        assert float(rows["PriorHook.observe"][0]) > 0
+        whole = rows["the whole run, CPU us/step"]
+        assert float(whole[0]) > 0 and float(whole[1]) > 0
