@@ -134,7 +134,8 @@ class StubbedHook:
         from hp_hr.hooks import PriorHook
         self.cls, self.zeros = PriorHook, {}
 
-    def _scores(self, hook, obs, advantage, info=None, phi_s=None, candidates=None, update=True, numpy=False):
+    def _scores(self, hook, obs, advantage, info=None, phi_s=None, candidates=None, update=True, numpy=False,
+                centre=False):
         n_act = hook.n_actions if candidates is None else candidates.shape[1]
         key = (len(obs), n_act, numpy)
         if key not in self.zeros:
