@@ -99,7 +99,7 @@ MUTATIONS = (
       "hook.scores(obs, q, info, phi_s, numpy=True, centre=True)", "hook.scores(obs, q, info, phi_s, numpy=True)",
       ("tests/test_golden.py::test_golden_run_is_unchanged[h-dqn-CartPole]",)),
     M("dqn-spread-not-zeroed", "bheda (H-DQN): Var Qbar(s') fed back unmasked at termination", "algorithms/dqn.py",
-      "next_qvar, absorbing=b.terminated)", "next_qvar)",
+      "next_qvar,\n                                     absorbing=b.terminated)", "next_qvar)",
       ("tests/test_golden.py::test_golden_run_is_unchanged[h-dqn-CartPole]",)),
     M("kernel-spread-kept-at-absorbing", "bheda (DQN), compiled path: Var Qbar(s') kept where s' is absorbing",
       "hp_hr/kernels.py", "sq += float(next_qvar[i] * (one - absorbing[i]))", "sq += float(next_qvar[i])",
