@@ -45,7 +45,7 @@ class CompiledPath:
         self.frames = frames
         self.pending: list[tuple[np.ndarray, np.ndarray]] = []     # (obs, codes) of recent decisions
         self._frame_state = None          # (prev frames [B, d], projections [B, bits] float64, ages [B])
-        self._buffers: dict = {}          # (rows, proj) -> (scaled obs [B, d] float32, projections [B, bits])
+        self._buffers: dict = {}          # rows -> (scaled obs [B, d], projections [B, bits], the proj used)
         self._scale = np.float32(hook.memory.obs_scale)
 
     # ---- hashing ----------------------------------------------------------------------------
@@ -124,8 +124,8 @@ class CompiledPath:
                 la = lookahead_from_info(info, hook.n_actions, len(obs))
             if la[0] is None:
                 codes, h_hat, norm.count = kernels.decide_discrete(
-                    y, hook._cand_mix, mem.table, mem._size_u64, adv, has_adv, centre, _NO_F, _NO_F, _NO_B, _NO_1, False,
-                    hook.eta, hook.kappa, norm.mean, norm.var, norm._std, norm.count, norm.eps, prior.clip, upd)
+                    y, hook._cand_mix, mem.table, mem._size_u64, adv, has_adv, centre, _NO_F, _NO_F, _NO_B, _NO_1,
+                    False, hook.eta, hook.kappa, norm.mean, norm.var, norm._std, norm.count, norm.eps, prior.clip, upd)
             else:
                 codes, h_hat, norm.count = kernels.decide_discrete(
                     y, hook._cand_mix, mem.table, mem._size_u64, adv, has_adv, centre, np.ascontiguousarray(la[0]),
@@ -153,7 +153,8 @@ class CompiledPath:
             acts = kernels.continuous_mix(np.ascontiguousarray(acts.reshape(len(acts), -1)), mem.action_low,
                                           mem.action_high, mem.action_bins)
         has_q, has_abs = next_qvar is not None, next_qvar is not None and absorbing is not None
-        arrays = [a if isinstance(a, np.ndarray) else np.asarray(a) for a in (delta, reward, phi_s, phi_next, violation)]
+        arrays = [a if isinstance(a, np.ndarray) else np.asarray(a)
+                  for a in (delta, reward, phi_s, phi_next, violation)]
         kernels.update_table(mem.table, mem._size_u64, codes, acts, discrete, *arrays,
                              np.asarray(next_qvar) if has_q else _NO_1, has_q,
                              np.asarray(absorbing) if has_abs else _NO_1, has_abs)
