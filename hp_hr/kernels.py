@@ -140,8 +140,8 @@ def frame_step(x, proj, prev, y, age, refresh):
     for a full projection: the returned mask marks them.  ``prev``, ``y`` and ``age`` of the other
     rows are updated in place.  (An eighth, not more: inside an h-a2c DoorKey-8x8 run a call's full
     projections cost about the same for one row as for several, since streaming the 1.5 MB
-    projection dominates, while the changed pixels' loop grows with their number; a quarter cost
-    286 us per call of 8 envs there, an eighth 231 us.)"""
+    projection dominates, while the changed pixels' loop grows with their number: in one run each a
+    quarter cost 286 us per call of 8 envs, an eighth 231 us, a gap within the runs' noise.)"""
     n, d = x.shape
     bits = proj.shape[1]
     full = np.zeros(n, np.bool_)
