@@ -25,9 +25,14 @@ import os
 import sys
 import time
 
+os.environ.setdefault("OMP_NUM_THREADS", "1")      # before numpy loads its BLAS: one thread
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 sys.path.insert(0, HERE)
+
+import torch  # noqa: E402
+
+torch.set_num_threads(1)                           # one torch thread, as every run here
 
 from overhead import CASES  # noqa: E402
 from throughput import chosen_cases, print_machine, run_ours  # noqa: E402
