@@ -102,6 +102,22 @@ SMALL_TASKS = {
 }
 
 
+# --protocol powered: the small study's three cheapest pairs at the seed counts that give a Welch test
+# at Holm's first step (0.05 / 3) 80% power against the paper's 29.4% cut in steps-to-80%
+# (results/powered/PLAN.md, computed by results/powered/plan.py from the small study's spreads and
+# held equal to it by tests/test_powered.py). Seeds 1000, 1001, ...: none of the paper's ten. The
+# runs take the small study's flags (its budgets, evaluations and code); the pairs run in this order.
+POWERED_SEED_START = 1000
+POWERED_TASKS = {"CartPole-v1": (("dqn", "h-dqn"), 45), "MiniGrid-DoorKey-5x5": (("ppo", "h-ppo"), 17),
+                 "LunarLander-v2": (("ppo", "h-ppo"), 18)}
+
+# --protocol paper-tasks: the paper's own tasks for three pairs at the paper's budgets and early
+# stopping (Sec. V-D), the paper's seeds in their order (the first seed of a pair is its base alone
+# when the grid is asked for one seed): task -> (pair, seeds per method)
+PAPER_TASKS = {"MiniGrid-DoorKey-8x8": (("a2c", "h-a2c"), 10), "Pong-RAM": (("dqn", "h-dqn"), 5),
+               "LunarLanderContinuous-v2": (("sac", "h-sac"), 5)}
+
+
 def small_flags(task: str, algo: str = "") -> tuple[str, ...]:
     """The flags of ``algo``'s runs on ``task`` in --protocol small (its pair's budget)."""
     spec = SMALL_TASKS[task]
@@ -222,9 +238,12 @@ def expand(algos: Sequence[str], tasks: Sequence[str], seeds: Sequence[int], fla
     return _dedupe(jobs)
 
 
+PROTOCOLS = ("paper", "small", "powered", "paper-tasks", "quick")
+
+
 def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], algos: Sequence[str] = (),
                   tasks: Sequence[str] = (), registry=None, columns: str = "all") -> tuple[list[Job], list[str]]:
-    """The jobs of ``--protocol paper|small|quick`` (optionally restricted by --algo / --env) and notes.
+    """The jobs of ``--protocol NAME`` (one of PROTOCOLS; optionally restricted by --algo / --env) and notes.
 
     ``columns="pairs"`` keeps only each task's (base, H-variant) pairs: the extra columns of
     ``--protocol small`` (HR only, HP only, RND) and the paper's secondary baselines are left out,
@@ -232,6 +251,7 @@ def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], 
     registry = registry or _registry()
     known = registry.all_tasks()
     notes = []
+    per_task: dict[str, tuple[int, ...]] = {}     # powered, paper-tasks: each task's own seeds unless --seeds
     if name == "paper":
         plan = {t: (known[t].paper_pairs, ("--early-stop",)) for t in registry.paper_task_names()}
         seeds = seeds or PAPER_SEEDS
@@ -246,8 +266,14 @@ def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], 
     elif name == "small":
         plan = {t: (spec["pairs"], small_flags(t)) for t, spec in SMALL_TASKS.items()}
         seeds = seeds or PAPER_SEEDS
+    elif name == "powered":
+        plan = {t: ((pair,), small_flags(t, pair[0])) for t, (pair, _) in POWERED_TASKS.items()}
+        per_task = {t: tuple(range(POWERED_SEED_START, POWERED_SEED_START + n)) for t, (_, n) in POWERED_TASKS.items()}
+    elif name == "paper-tasks":
+        plan = {t: ((pair,), ("--early-stop",)) for t, (pair, _) in PAPER_TASKS.items()}
+        per_task = {t: PAPER_SEEDS[:n] for t, (_, n) in PAPER_TASKS.items()}
     else:
-        raise UsageError(f"--protocol: expected 'paper', 'small' or 'quick', got {name!r}")
+        raise UsageError(f"--protocol: expected one of {', '.join(PROTOCOLS)}, got {name!r}")
     jobs = []
     for task, (pairs, pflags) in plan.items():
         if tasks and task not in tasks:
@@ -259,12 +285,16 @@ def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], 
         if name == "small" and columns == "all":
             variants += [(m, "", ()) for m in SMALL_TASKS[task]["also"]]
             variants += [(m, "hp-only", ("--lam", "0")) for m in SMALL_TASKS[task]["hp_only"]]
+        task_jobs = []
         for algo, tag, extra in dict.fromkeys(variants):
             if algos and algo not in algos:
                 continue
-            own = small_flags(task, algo) if name == "small" else pflags
-            for seed in seeds:
-                jobs.append(Job(algo, task, seed, tag, tuple(own) + tuple(flags) + extra))
+            own = small_flags(task, algo) if name in ("small", "powered") else pflags
+            for seed in (seeds or per_task[task]):
+                task_jobs.append(Job(algo, task, seed, tag, tuple(own) + tuple(flags) + extra))
+        if per_task:         # seed by seed, so that a grid stopped part-way leaves both arms the same size
+            task_jobs.sort(key=lambda j: (seeds or per_task[task]).index(j.seed))
+        jobs += task_jobs
     if not jobs:
         raise UsageError(f"--protocol {name}: no run left after the --algo/--env filters")
     return _dedupe(jobs), notes
@@ -825,9 +855,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--algo", default="", help="comma-separated algorithms")
     p.add_argument("--env", default="", help="comma-separated tasks")
     p.add_argument("--seeds", default="", help="'paper' (the ten seeds of Sec. V-C) or e.g. 0,7,13 (default: 0)")
-    p.add_argument("--protocol", default="", choices=["", "paper", "small", "quick"],
+    p.add_argument("--protocol", default="", choices=("",) + PROTOCOLS,
                    help="paper: the 10 tasks x pairs x 10 seeds at the paper's budgets; small: the reduced-budget "
-                        "replication of README 'Results' (10 seeds, CPU-sized budgets); quick: minutes on a laptop")
+                        "replication of README 'Results' (10 seeds, CPU-sized budgets); powered: three of its pairs "
+                        "with the seeds of results/powered/PLAN.md; paper-tasks: DoorKey-8x8, Pong-RAM and "
+                        "LunarLanderContinuous at the paper's budgets; quick: minutes on a laptop")
     p.add_argument("--columns", default="all", choices=["all", "pairs"],
                    help="with --protocol: 'pairs' runs only each task's (base, H-variant) pairs, the extra columns later")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="runs at a time (default: the cores)")
@@ -903,7 +935,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                    for ab in ablations for tag, extra in ablation_variants(j.algo, ab)])
     else:
         if not algos or not tasks:
-            raise UsageError("a grid needs --algo a,b and --env t1[,t2] (or --protocol paper|small|quick)")
+            raise UsageError("a grid needs --algo a,b and --env t1[,t2] (or --protocol " + "|".join(PROTOCOLS) + ")")
         jobs = expand(algos, tasks, seeds or (0,), passthrough, ablations)
     jobs, more = drop_unavailable(jobs)
     notes += more

@@ -1,0 +1,115 @@
+"""The powered study (results/powered): its plan is computed, not typed, the grid runs exactly the
+plan's seeds, and the plan was committed before any of the study's runs."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from protocol import grid
+from runkeeper.seeding import PAPER_SEEDS
+
+REPO = Path(__file__).resolve().parents[1]
+FOLDER = REPO / "results" / "powered"
+
+
+def _plan_module():
+    spec = importlib.util.spec_from_file_location("powered_plan", FOLDER / "plan.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_welch_power_matches_a_simulation():
+    """The noncentral-t power of the plan against the rejection rate of welch_p on normal samples."""
+    import numpy as np
+    from protocol.stats import welch_p
+    plan = _plan_module()
+    rs = np.random.RandomState(0)
+    n, delta, sb, sh, alpha = 12, 1.0, 1.0, 1.5, 0.05 / 3
+    hits = sum(welch_p(rs.normal(delta, sb, n), rs.normal(0.0, sh, n)) < alpha for _ in range(4000))
+    assert abs(hits / 4000 - plan.welch_power(delta, sb, sh, n, alpha)) < 0.025
+
+
+def test_seeds_needed_is_the_least_n_with_the_power():
+    plan = _plan_module()
+    for r in plan.plan():
+        args = (r["delta"], r["sd_base"], r["sd_h"])
+        assert plan.welch_power(*args, r["n"], 0.05 / 3) >= 0.8 > plan.welch_power(*args, r["n"] - 1, 0.05 / 3)
+
+
+def test_grid_runs_the_plans_numbers():
+    plan = _plan_module()
+    rows = plan.plan()
+    assert [r["task"] for r in rows] == list(grid.POWERED_TASKS)
+    for r in rows:
+        pair, n = grid.POWERED_TASKS[r["task"]]
+        assert "→".join(pair) == r["pair"] and n == r["n"]
+        assert r["seeds"] == (grid.POWERED_SEED_START, grid.POWERED_SEED_START + n - 1)
+    jobs, _ = grid.protocol_jobs("powered", None, ())
+    assert len(jobs) == 2 * sum(r["n"] for r in rows)
+    assert not {j.seed for j in jobs} & set(PAPER_SEEDS)
+    for r in rows:          # the small study's flags: its budget, 21 evaluations, no early stop
+        flags = {j.flags for j in jobs if j.task == r["task"]}
+        assert flags == {grid.small_flags(r["task"], r["pair"].split("→")[0])}
+        assert f"--total-steps {r['budget']}" in " ".join(flags.pop())
+    # seed by seed: at any cut of the list the two arms differ by at most one run
+    for k in range(len(jobs)):
+        for task, (pair, _) in grid.POWERED_TASKS.items():
+            counts = [sum(1 for j in jobs[:k] if j.task == task and j.algo == a) for a in pair]
+            assert abs(counts[0] - counts[1]) <= 1
+
+
+def test_plan_md_holds_the_computed_table():
+    """The table in PLAN.md is the one plan.py computes now (numbers, not wording)."""
+    plan = _plan_module()
+    text = (FOLDER / "PLAN.md").read_text()
+    for r in plan.plan():
+        line = next(x for x in text.splitlines() if x.startswith(f"| {r['task']} |"))
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert float(cells[2]) == pytest.approx(r["threshold"], abs=5e-4)
+        assert int(cells[3]) == r["budget"]
+        assert int(cells[8]) == r["n"]
+        assert float(cells[9]) == pytest.approx(r["power_at_n"], abs=5e-4)
+        assert cells[11] == f"{r['seeds'][0]}-{r['seeds'][1]}"
+
+
+def _git(*args: str) -> str:
+    return subprocess.run(["git", "-C", str(REPO), *args], capture_output=True, text=True, check=True).stdout.strip()
+
+
+def _history_or_skip() -> None:
+    if shutil.which("git") is None or not (REPO / ".git").exists():
+        pytest.skip("no git checkout: the plan's order needs the history")
+    if _git("rev-parse", "--is-shallow-repository") == "true":
+        pytest.skip("a shallow clone: the plan's order needs the whole history")
+
+
+def _first_commit(path: Path) -> str:
+    out = _git("log", "--diff-filter=A", "--format=%H", "--", str(path.relative_to(REPO)))
+    return out.splitlines()[-1] if out else ""
+
+
+def _is_ancestor(a: str, b: str) -> bool:
+    return subprocess.run(["git", "-C", str(REPO), "merge-base", "--is-ancestor", a, b]).returncode == 0
+
+
+def test_plan_precedes_every_run():
+    _history_or_skip()
+    plan_commits = _git("log", "--format=%H", "--", "results/powered/PLAN.md").splitlines()
+    assert plan_commits, "PLAN.md is not committed"
+    last_plan = plan_commits[0]
+    for summary in sorted(FOLDER.glob("*/*/seed*/summary.json")):
+        added = _first_commit(summary)
+        if not added:
+            continue        # a run not committed yet is checked once it is
+        assert added != last_plan and _is_ancestor(last_plan, added), \
+            f"{summary.parent} was committed before (or with) the plan's last change"
+        ran_from = json.loads((summary.parent / "config.json").read_text())["git_commit"]
+        code = re.sub(r"\+dirty$", "", ran_from)
+        assert _is_ancestor(last_plan, code), f"{summary.parent} ran from {ran_from}, which lacks the plan"
