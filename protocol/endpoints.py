@@ -304,6 +304,16 @@ def steps_to_threshold(steps: np.ndarray, returns: np.ndarray, threshold: float,
     return float(x0 + (threshold - y0) / (y1 - y0) * (x1 - x0)), True
 
 
+def steps_first_evaluation(steps: np.ndarray, returns: np.ndarray, threshold: float,
+                           budget: float) -> tuple[float, bool]:
+    """The step of the first evaluation at or above ``threshold``, no interpolation (the second
+    reading of the steps endpoint beside ``steps_to_threshold``); (budget, False) if none is."""
+    hit = np.nonzero(np.asarray(returns, dtype=np.float64) >= threshold)[0]
+    if len(hit) == 0:
+        return float(budget), False
+    return float(np.asarray(steps, dtype=np.float64)[int(hit[0])]), True
+
+
 def final_score(returns: np.ndarray, last: int = FINAL_EVALS) -> float:
     """Mean of the last five evaluations (Sec. V-D ii)."""
     returns = np.asarray(returns, dtype=np.float64)
@@ -322,11 +332,12 @@ def stability(final_scores: Iterable[float], eps: float = 1e-8) -> float:
 def run_endpoints(run: RunRecord, thr: Threshold | None) -> dict:
     """The per-run endpoints (one row of per_run.csv)."""
     if thr is None:
-        steps80, crossed = float("nan"), False
+        steps80, crossed, first = float("nan"), False, float("nan")
     else:
         steps80, crossed = steps_to_threshold(run.steps, run.returns, thr.value, run.budget)
+        first = steps_first_evaluation(run.steps, run.returns, thr.value, run.budget)[0]
     return {"task": run.task, "domain": run.domain, "method": run.method, "algo": run.algo, "tag": run.tag,
-            "seed": run.seed, "steps_to_80": steps80, "crossed": crossed,
+            "seed": run.seed, "steps_to_80": steps80, "crossed": crossed, "steps_first_eval": first,
             "threshold": thr.value if thr else float("nan"), "final_score": final_score(run.returns),
             "budget": run.budget, "budget_used": run.budget_used,
             "early_stopped": run.early_stopped,
