@@ -60,6 +60,12 @@ CASES: dict[str, list[str]] = {
                       "--eval-every", "128", "--eval-episodes", "1"],
     "h-ppo-DoorKey": ["--algo", "h-ppo", "--env", "MiniGrid-DoorKey-5x5", *PPO_TINY, "--total-steps", "256",
                       "--eval-every", "128", "--eval-episodes", "1"],
+    # A2C on an image task: the CNN backbone, the egocentric frames and the prior's image projection
+    # (two envs, so that episodes end by truncation at 250 steps inside the run)
+    "a2c-DoorKey": ["--algo", "a2c", "--env", "MiniGrid-DoorKey-5x5", "--num-envs", "2", "--total-steps", "600",
+                    "--eval-every", "300", "--eval-episodes", "1"],
+    "h-a2c-DoorKey": ["--algo", "h-a2c", "--env", "MiniGrid-DoorKey-5x5", "--num-envs", "2", "--total-steps", "600",
+                      "--eval-every", "300", "--eval-episodes", "1"],
 }
 FILES = ("evals.csv", "train.csv", "audit.jsonl")
 
