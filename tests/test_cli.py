@@ -4,8 +4,8 @@ during training (then summary.json says failed), and no run folder is ever damag
 ``CASES`` is the one list of bad inputs.  Every row runs through ``run.main`` against an ``--out``
 that already holds a finished run in the row's target folder (or an interrupted / failed one where
 the row needs it); afterwards that folder must be byte for byte what it was, and for status 2
-nothing at all may have been written.  README's table "Bad input, and what the program says" is
-rendered from this list (``python tests/test_cli.py`` prints it; a test fails when they differ).
+nothing at all may have been written.  The table of docs/errors.md ("Bad input, and what the program
+says") is rendered from this list (``python tests/test_cli.py`` prints it; a test fails when they differ).
 """
 from __future__ import annotations
 
@@ -32,8 +32,8 @@ from runkeeper.cli import CommonArgs, UsageError, resolve  # noqa: E402
 from runkeeper.runlog import run_dir  # noqa: E402
 from test_dqn_reliability import NanObsEnv  # noqa: E402  (its observation turns NaN at step 30)
 
-README = ROOT / "README.md"
-README_HEADING = "### Bad input, and what the program says"
+ERRORS_PAGE = ROOT / "docs" / "errors.md"
+ERRORS_HEADING = "# Bad input, and what the program says"
 
 # one tiny h-dqn run on CartPole: the finished (or interrupted) run that every row must leave intact
 BASE = ["--algo", "h-dqn", "--env", "CartPole-v1", "--total-steps", "200", "--eval-episodes", "1", "--quiet",
@@ -51,10 +51,10 @@ def base(*extra: str, algo: str | None = None) -> tuple[str, ...]:
 
 @dataclass(frozen=True)
 class Case:
-    case: str                        # what the user did (README's first column)
+    case: str                        # what the user did (the table's first column)
     argv: tuple[str, ...]            # run.py's arguments; {out}, {tmp} and {run} are filled in
     code: int                        # 2: bad input; 1: a failure during training
-    message: str                     # a fragment of the one line on stderr (README's second column)
+    message: str                     # a fragment of the one line on stderr (the table's second column)
     folder: str = "finished"         # what the target folder holds first: finished | interrupted | failed | none
     setup: str = ""                  # a name in SETUPS: files to write or functions to patch
 
@@ -393,18 +393,18 @@ def test_bad_input_one_line_and_the_run_folder_intact(case, runs, tmp_path, caps
 
 
 # --------------------------------------------------------------------------------------------
-# README's table is this list
+# docs/errors.md's table is this list
 # --------------------------------------------------------------------------------------------
 
-def readme_table() -> str:
+def cases_table() -> str:
     lines = ["| case | message (one line on stderr) | exit |", "|---|---|---|"]
     for c in CASES:
         lines.append(f"| {c.case.strip()} | `{c.message.replace('{tmp}/', '')}` | {c.code} |")
     return "\n".join(lines)
 
 
-def readme_section(text: str) -> str:
-    after = text.split(README_HEADING, 1)[1]
+def page_table(text: str) -> str:
+    after = text.split(ERRORS_HEADING, 1)[1]
     table = [ln for ln in after.splitlines() if ln.startswith("|")]
     start = after.splitlines().index(table[0])
     rows = []
@@ -415,9 +415,9 @@ def readme_section(text: str) -> str:
     return "\n".join(rows)
 
 
-def test_readme_table_is_the_list_of_cases():
-    assert readme_section(README.read_text()) == readme_table(), \
-        "README's bad-input table differs from tests/test_cli.py's CASES; python tests/test_cli.py --write"
+def test_the_errors_page_table_is_the_list_of_cases():
+    assert page_table(ERRORS_PAGE.read_text()) == cases_table(), \
+        "docs/errors.md's bad-input table differs from tests/test_cli.py's CASES; python tests/test_cli.py --write"
 
 
 def test_every_row_has_a_distinct_case():
@@ -551,7 +551,7 @@ def test_fresh_starts_a_finished_run_over(runs, tmp_path):
 
 
 def test_minigrid_ids_run_as_generic_tasks(tmp_path):
-    """README: any registered gymnasium id with array observations runs; MiniGrid's own Dict
+    """docs/paper-to-code.md, "The tasks": any registered gymnasium id with array observations runs; MiniGrid's own Dict
     observation is replaced by the full-grid RGB view of the DoorKey tasks."""
     task = get_task("MiniGrid-Empty-5x5-v0")
     assert task.network == "cnn" and task.action == "discrete"
@@ -602,11 +602,11 @@ def test_corrupt_inverts_a_seeded_subset_and_is_recorded():
 
 
 if __name__ == "__main__":
-    # print README's table, or write it into README.md with --write
-    table = readme_table()
+    # print the table, or write it into docs/errors.md with --write
+    table = cases_table()
     if "--write" in sys.argv:
-        text = README.read_text()
-        README.write_text(text.replace(readme_section(text), table))
-        print(f"README.md: {len(CASES)} rows written")
+        text = ERRORS_PAGE.read_text()
+        ERRORS_PAGE.write_text(text.replace(page_table(text), table))
+        print(f"docs/errors.md: {len(CASES)} rows written")
     else:
         print(table)

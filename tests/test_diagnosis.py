@@ -1,7 +1,14 @@
-"""results/diagnosis/analyse.py, the script behind README "Results" / "Why, measured": its readings
-of a run, and the figures the README quotes, recomputed from the committed run folders."""
+"""results/diagnosis/analyse.py, the script behind docs/results.md: its readings of a run; and every
+figure README.md and docs/*.md quote, recomputed from the committed run folders and report tables.
+
+A quoted figure carries a marker right after it, ``0.027<!-- SOURCE: ARG, ARG -->``, where SOURCE is a
+CSV file of the repository (ARGS: the leading cells of its row, then the column) or a name in
+``SOURCES`` (ARGS: that function's arguments), and the figure must be the source's value written
+with the figure's own decimals (k and M after it scale by 1e3 and 1e6; < or > before it makes it a
+bound), so rewording the sentence around a figure changes nothing and a stale figure fails."""
 from __future__ import annotations
 
+import functools
 import importlib.util
 import re
 from pathlib import Path
@@ -74,237 +81,347 @@ def test_the_subgoal_push_reads_the_decisions_that_reached_a_subgoal(analyse, tm
     assert analyse.subgoal_push("t")["h-x"] == pytest.approx(got["h-x"])
 
 
-def _readme() -> str:
-    return re.sub(r"\s+", " ", (ROOT / "README.md").read_text())
+# --------------------------------------------------------------------------------------------
+# Figures quoted in README.md and docs/*.md, each checked against the source its marker names
+# --------------------------------------------------------------------------------------------
+
+PAGES = sorted((ROOT / "docs").glob("*.md")) + [ROOT / "README.md"]
+_NUMBER = r"(?P<bound>[<>]=?\s?|≥\s?|≤\s?)?(?P<num>[-−]?(?:\d{1,3}(?:,\d{3})+|\d+)(?:\.\d+)?)(?P<unit>[kM%]?)"
+MARKER = re.compile(r"(?:" + _NUMBER + r")?(?P<gap>\s*)<!--\s*(?P<source>[^:>]+?):(?P<args>[^>]*?)-->")
+HERE_DIAG = ROOT / "results" / "diagnosis"
 
 
-#: (study, method, what the README says, built from that method's row)
-QUOTES = [
-    ("cartpole-ppo", "ppo", lambda r: f"PPO ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
-    ("cartpole-ppo", "h-ppo", lambda r: f"H-PPO at {r['final']:.0f} ± {r['final_sd']:.0f}"),
-    ("cartpole-ppo", "h-ppo", lambda r: f"Welch p = {r['p_final']:.2f}"),
-    ("cartpole-ppo", "h-ppo+hp-only", lambda r: f"{r['final']:.0f} ± {r['final_sd']:.0f} with HP only"),
-    ("cartpole-ppo", "h-ppo+hr-only", lambda r: f"{r['final']:.0f} ± {r['final_sd']:.0f} with HR only"),
-    ("cartpole-ppo", "h-ppo+hr-only", lambda r: f"falls from {r['before']:.0f} to {r['after']:.0f}"),
-    ("cartpole-ppo", "h-ppo", lambda r: f"{r['kl'][0]:.4f} nats on H-PPO CartPole"),
-    ("cartpole-dqn", "h-dqn+hp-only", lambda r: f"H-DQN ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
-    ("cartpole-dqn", "dqn", lambda r: f"DQN ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
-    ("cartpole-dqn", "h-dqn+hp-only", lambda r: f"(Welch p = {r['p_final']:.2f}"),
-    ("cartpole-dqn", "h-dqn", lambda r: f"With the shaping on it ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
-    ("doorkey-ppo", "h-ppo", lambda r: f"{r['kl'][0]:.4f} falling to {r['kl'][2]:.4f} on DoorKey"),
-    ("doorkey-ppo", "pbrs-ppo", lambda r: f"reaches PPO's mark at a median of {r['steps80']:.0f} steps"),
-    ("doorkey-ppo", "ppo", lambda r: f"against PPO's {r['steps80']:.0f}"),
-    ("doorkey-ppo", "h-ppo", lambda r: f"and H-PPO's {r['steps80']:.0f}: 11.0% sooner"),
-    ("doorkey-ppo", "pbrs-ppo", lambda r: f"It ends at {r['final']:.3f} ± {r['final_sd']:.3f}"),
-    ("doorkey-ppo", "ppo", lambda r: f"PPO at {r['final']:.3f} ± {r['final_sd']:.3f}"),
-    ("doorkey-a2c-150k", "h-a2c", lambda r: f"H-A2C: {r['crossed']} of {r['n']} seeds cross the mark by 150k, at a "
-                                            f"median of {r['steps80']:.0f} steps"),
-    ("doorkey-a2c-150k", "h-a2c+hr-only", lambda r: f"{r['crossed']} of {r['n']} cross it (Fisher's exact p = "
-                                                    f"{r['p_hit_vs_full']:.3f} against H-A2C), the first at "
-                                                    f"{r['earliest']:.0f} steps"),
-    ("doorkey-a2c-150k", "h-a2c+hp-only", lambda r: f"HP only (`h-a2c --lam 0`): {r['crossed']} of {r['n']}, with "
-                                                    f"every evaluation of every seed at 0 (p = {r['p_hit_vs_full']:.3f})"),
-    ("doorkey-a2c-150k", "h-a2c", lambda r: f"KL(pi' || pi_theta) is {r['kl'][0]:.4f} nats"),
-    ("doorkey-a2c-150k", "h-a2c", lambda r: f"H-A2C's at {r['earliest']:.0f})"),
-    ("doorkey-a2c", "a2c", lambda r: f"A2C's {r['n']} seeds reach the pair's mark at a median of {r['steps80']:.0f} steps"),
-    ("doorkey-a2c", "a2c", lambda r: f"and {r['ends_above']} of them end above it"),
-    ("doorkey-a2c", "h-a2c", lambda r: f"at a median of {r['steps80']:.0f} steps, all "
-                                       f"{'ten' if r['crossed'] == r['n'] == 10 else r['crossed']} of them, the first "
-                                       f"at {r['earliest']:.0f}"),
-    ("doorkey-a2c", "a2c", lambda r: f"A2C's reach it at {r['steps80']:.0f}"),
-    ("doorkey-a2c", "h-a2c", lambda r: f"mean evaluation is {r['early']:.3f} and A2C's"),
-    ("doorkey-a2c", "a2c", lambda r: f"and A2C's {r['early']:.3f}"),
-    ("doorkey-a2c", "h-a2c", lambda r: "(Welch p < 0.001)" if r["p_early"] < 0.001 else f"(Welch p = {r['p_early']:.3f})"),
-    ("doorkey-a2c", "h-a2c", lambda r: f"KL(pi' || pi_theta) is {r['kl'][0]:.4f} nats per decision before 1/3 of "
-                                       f"the budget, {r['kl'][1]:.4f} up to the anneal and {r['kl'][2]:.4f} during it"),
-    ("doorkey-a2c", "h-a2c", lambda r: f"close to the {r['kl'][1]:.4f} that the ten seeds average"),
-    ("doorkey-a2c", "h-a2c", lambda r: f"H-A2C's final score ({r['final']:.3f} ± {r['final_sd']:.3f})"),
-    ("doorkey-a2c", "a2c", lambda r: f"above A2C's ({r['final']:.3f} ± {r['final_sd']:.3f})"),
-    ("doorkey-a2c-avx512", "a2c", lambda r: f"reach the mark at a median of {r['steps80']:.0f} steps ({r['crossed']} of "
-                                            f"{r['n']} cross it)"),
-    ("doorkey-a2c-avx512", "a2c", lambda r: f"and end at {r['final']:.3f} ± {r['final_sd']:.3f}. H-A2C's"),
-    ("doorkey-a2c-avx512", "h-a2c", lambda r: f"(Welch p = {r['p_steps']:.3f} on the steps)"),
-    ("doorkey-ppo", "h-ppo+hp-only", lambda r: f"reaches the mark at a median of {r['steps80']:.0f} steps"),
-    ("doorkey-ppo", "h-ppo+hp-only", lambda r: f"and ends at {r['final']:.3f} ± {r['final_sd']:.3f}"),
-    ("lunarlander-ppo", "h-ppo", lambda r: f"holds it at a median of {r['held']:.0f} steps"),
-    ("lunarlander-ppo", "ppo", lambda r: f"and PPO at {r['held']:.0f}"),
-    ("lunarlander-ppo", "h-ppo", lambda r: f"{r['ends_above']} H-PPO seeds"),
-    ("lunarlander-ppo", "ppo", lambda r: f"and {r['ends_above']} PPO seeds end above the mark"),
-    ("lunarlander-ppo", "h-ppo", lambda r: f"over 25k-100k steps is {r['early']:.0f}"),
-    ("lunarlander-ppo", "ppo", lambda r: f"against PPO's {r['early']:.0f}"),
-    ("lunarlander-ppo", "h-ppo", lambda r: f"(Welch p = {r['p_early']:.2f})"),
-    ("lunarlander-ppo", "h-ppo", lambda r: f"{r['kl'][0]:.4f} nats per decision and falls to {r['kl'][2]:.4f}"),
-    ("lunarlander-ppo", "h-ppo", lambda r: f"goes from {r['before']:.0f} at 50-65% of the budget to {r['after']:.0f}"),
-    ("lunarlander-ppo", "h-ppo+hp-only", lambda r: f"HP only ends at {r['final']:.0f} ± {r['final_sd']:.0f} "
-                                                   f"(Welch p = {r['p_final']:.2f}"),
-    ("lunarlander-ppo", "h-ppo+hr-only", lambda r: f"HR only at {r['final']:.0f} ± {r['final_sd']:.0f} "
-                                                   f"(p = {r['p_final']:.2f})"),
-    ("lunarlander-ppo", "h-ppo+hr-only", lambda r: f"and HR only {r['n'] - r['ends_above']} of {r['n']}"),
-    ("lunarlander-ppo", "h-ppo+hp-only", lambda r: f"HP only {r['n'] - r['ends_above']} of {r['n']}"),
-    ("lunarlander-ppo", "pbrs-ppo", lambda r: f"ends at {r['final']:.0f} ± {r['final_sd']:.0f} (Welch p = "
-                                              f"{r['p_final']:.2f} against PPO). {r['n'] - r['ends_above']} of its"),
-    ("lunarlander-ppo", "pbrs-ppo", lambda r: f"holds the mark at a median of {r['held']:.0f} steps, against PPO's"),
-    ("lunarlander-ppo", "ppo", lambda r: f"against PPO's {r['held']:.0f}. Holm"),
-    ("lunarlander-ppo", "rnd-ppo", lambda r: f"reaches the mark at a median of {r['steps80']:.0f} steps"),
-    ("lunarlander-ppo", "rnd-ppo", lambda r: f"(Welch p = {r['p_steps']:.3f}; 0.104 after Holm"),
-    ("lunarlander-ppo", "rnd-ppo", lambda r: f"and ends at {r['final']:.0f} ± {r['final_sd']:.0f}."),
-    ("pendulum-sac", "h-sac", lambda r: f"moves the SIR pick by {r['kl'][1]:.4f} nats per decision"),
-    ("pendulum-sac", "h-sac", lambda r: f"and {r['kl'][2]:.4f} while beta anneals"),
-    ("pendulum-sac", "h-sac", lambda r: f"{r['final']:.1f} ± {r['final_sd']:.1f} for H-SAC"),
-    ("pendulum-sac", "sac", lambda r: f"{r['final']:.1f} ± {r['final_sd']:.1f} for SAC"),
-    ("pendulum-sac", "h-sac", lambda r: f"(Welch p = {r['p_final']:.2f}). At"),
-    ("sokoban-ppo", "h-ppo", lambda r: f"80% of PPO's gain from -5.93 to its plateau of -0.65) at a median of {r['steps80']:.0f} steps"),
-    ("sokoban-ppo", "ppo", lambda r: f"and PPO's at {r['steps80']:.0f}: 4.4% sooner"),
-    ("sokoban-ppo", "h-ppo", lambda r: f"All {'ten' if r['crossed'] == 10 else r['crossed']} H-PPO seeds cross the mark"),
-    ("sokoban-ppo", "ppo", lambda r: f"and {r['crossed']} of PPO's."),
-    ("sokoban-ppo", "h-ppo", lambda r: f"H-PPO ends at {r['final']:.2f} ± {r['final_sd']:.2f} against"),
-    ("sokoban-ppo", "ppo", lambda r: f"against {r['final']:.2f} ± {r['final_sd']:.2f} (Welch p"),
-    ("sokoban-ppo", "h-ppo", lambda r: f"(Welch p = {r['p_final']:.2f})"),
-    ("sokoban-ppo", "h-ppo", lambda r: f"{r['kl'][0]:.4f} nats per decision before 1/3 of the budget, "
-                                       f"{r['kl'][1]:.4f} up to the anneal and {r['kl'][2]:.4f} during it"),
-    ("sokoban-ppo", "h-ppo", lambda r: f"goes from {r['before']:.2f} at 50-65% of the budget to {r['after']:.2f} at 85-100%"),
-    ("sokoban-ppo", "ppo", lambda r: f"PPO's from {r['before']:.2f} to {r['after']:.2f}."),
-    ("lunarlander-grids", "ppo", lambda r: f"PPO reaches it at a median of {r['steps80']:.0f} steps"),
-    ("lunarlander-grids", "h-ppo", lambda r: f"H-PPO at {r['steps80']:.0f} (Welch p = {r['p_steps']:.2f})"),
-    ("lunarlander-grids", "h-ppo+beta1", lambda r: f"range from {r['steps80']:.0f} steps (beta0 = 1)"),
-    ("lunarlander-grids", "h-ppo+beta0.25", lambda r: f"to {r['steps80']:.0f} (beta0 = 0.25)"),
-    ("lunarlander-grids", "h-ppo+beta0.25", lambda r: f"grows from {r['kl'][0]:.4f} nats per decision at beta0 = 0.25"),
-    ("lunarlander-grids", "h-ppo+beta1", lambda r: f"to {r['kl'][0]:.4f} at beta0 = 1"),
-    ("lunarlander-grids", "h-ppo+lam0.25", lambda r: f"ends at {r['final']:.0f} ± {r['final_sd']:.0f} with lambda = 0.25"),
-    ("lunarlander-grids", "h-ppo+lam1", lambda r: f"at {r['final']:.0f} ± {r['final_sd']:.0f} with lambda = 1, where PPO"),
-    ("lunarlander-grids", "h-ppo+lam1", lambda r: f"(Welch p = {r['p_final']:.2f}). Over the 20 runs"),
-    ("lunarlander-grids", "ppo", lambda r: f"where PPO ends at {r['final']:.0f} ± {r['final_sd']:.0f}"),
-    ("lunarlander-grids", "h-ppo+drop-bheda", lambda r: f"only {r['ends_above']} of the {r['n']} seeds end above the "
-                                                        f"mark ({r['final']:.0f} ± {r['final_sd']:.0f})"),
-    ("lunarlander-grids", "h-ppo+drop-bheda", lambda r: f"Its p against PPO is {r['p_final']:.2f}."),
-    ("sokoban-ppo", "h-ppo+hp-only", lambda r: f"reaches the mark at a median of {r['steps80']:.0f} steps, 1.2% sooner"),
-    ("sokoban-ppo", "h-ppo+hp-only", lambda r: f"with {r['crossed']} of {r['n']} seeds crossing it, and ends at "
-                                               f"{r['final']:.2f} ± {r['final_sd']:.2f} (Welch p = {r['p_final']:.2f} "
-                                               f"against PPO)"),
-    ("sokoban-ppo", "pbrs-ppo", lambda r: f"reaches it at {r['steps80']:.0f} steps, 0.4% later, with all "
-                                          f"{'ten' if r['crossed'] == r['n'] == 10 else r['crossed']} crossing"),
-    ("sokoban-ppo", "pbrs-ppo", lambda r: f"ends at {r['final']:.2f} ± {r['final_sd']:.2f} (p = {r['p_final']:.2f})"),
-]
+def markers(text: str):
+    """(line, the figure or None, its bound or '', its unit, the source, its arguments) of every marker."""
+    for m in MARKER.finditer(text):
+        num = m.group("num") if m.group("num") and not m.group("gap") else None
+        yield (text.count("\n", 0, m.start()) + 1, num, (m.group("bound") or "").strip(), m.group("unit") or "",
+               m.group("source").strip(), [a.strip() for a in m.group("args").split(",")] if m.group("args").strip() else [])
 
 
-@pytest.mark.parametrize("study,method,quote", QUOTES, ids=[f"{s}-{m}-{i}" for i, (s, m, _) in enumerate(QUOTES)])
-def test_the_readme_quotes_what_analyse_computes_from_the_committed_runs(analyse, study, method, quote):
-    thr, rows = analyse.summarise(study, write=False)
+def _all_markers():
+    for page in PAGES:
+        for line, num, bound, unit, source, args in markers(page.read_text()):
+            if " " in source:
+                continue                                # a comment, e.g. the table markers of test_results.py
+            yield pytest.param(page, line, num, bound, unit, source, args, id=f"{page.name}:{line}")
+
+
+_analyse_mod = None
+
+
+def _analyse():
+    global _analyse_mod
+    if _analyse_mod is None:
+        spec = importlib.util.spec_from_file_location("analyse_for_figures", SCRIPT)
+        _analyse_mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(_analyse_mod)
+    return _analyse_mod
+
+
+@functools.lru_cache(maxsize=None)
+def _summary(study: str):
+    thr, rows = _analyse().summarise(study, write=False)
     assert thr is not None, f"{study}: no finished base runs committed"
-    row = next(r for r in rows if r["method"] == method)
+    return thr, {r["method"]: r for r in rows}
+
+
+def _diagnosis(study, method, field):
+    """python results/diagnosis/analyse.py STUDY: a field of METHOD's row (kl0..kl2: the KL phases;
+    below: seeds that end under the mark; sooner/later: % of the base's median steps to the mark;
+    threshold, s0, plateau: the study's mark)."""
+    thr, rows = _summary(study)
+    if field in ("threshold", "s0", "plateau"):
+        return {"threshold": thr.value, "s0": thr.s0, "plateau": thr.plateau}[field]
+    row = rows[method]
     assert row["n"] > 0, f"{study}: no finished {method} runs committed"
-    text = quote(row)
-    assert text in _readme(), (f"README no longer says {text!r} ({study}, {method}): run "
-                               f"python results/diagnosis/analyse.py {study} and update README 'Results'")
+    if field.startswith("kl"):
+        return row["kl"][int(field[2:])]
+    if field == "below":
+        return row["n"] - row["ends_above"]
+    if field in ("sooner", "later"):
+        base = rows[_analyse().STUDIES[study][2]]["steps80"]
+        pct = 100 * (base - row["steps80"]) / base
+        return pct if field == "sooner" else -pct
+    return row[field]
 
 
-def test_a2c_scores_0_at_every_evaluation_of_its_150k_doorkey_runs_as_the_readme_says(analyse):
+def _diffs(study, a, b):
+    """analyse.py STUDY: METHOD A's mean final score minus METHOD B's."""
+    _, rows = _summary(study)
+    return rows[a]["final"] - rows[b]["final"]
+
+
+def _untimed(what):
+    """The study's runs whose summary.json has no cpu_s (results/small/report/per_run.csv): their
+    count, or their wall-clock in hours."""
+    import csv
+    rows = [r for r in csv.DictReader((ROOT / "results" / "small" / "report" / "per_run.csv").open()) if not r["cpu_s"]]
+    return len(rows) if what == "count" else sum(float(r["wall_s"]) for r in rows) / 3600
+
+
+def _seeds(study, method, what, stat):
+    """Over METHOD's seeds in STUDY: the min, max or median of the final score or the steps to the mark."""
+    from protocol import endpoints as ep
+    a = _analyse()
+    thr, _ = _summary(study)
+    roots, task, _, _ = a.STUDIES[study]
+    rs = a.runs(roots, task, method)
+    if what == "final":
+        x = np.array([ep.final_score(r.returns) for r in rs])
+    else:
+        x = np.array([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in rs])
+    return float({"min": np.min, "max": np.max, "median": np.median}[stat](x))
+
+
+def _never(study, method, k):
+    """The k-th (from 0) seed of METHOD in STUDY that scores 0 at every evaluation."""
+    a = _analyse()
+    roots, task, _, _ = a.STUDIES[study]
+    return sorted(r.seed for r in a.runs(roots, task, method) if not r.returns.any())[int(k)]
+
+
+def _subgoal(study, what):
+    """analyse.py STUDY's push on the acts that reach a subgoal: n decisions, their ratio pi'/pi, the
+    ratio elsewhere, or the ratio as per cent more likely."""
+    a = _analyse()
+    n, at, other = a.subgoal_push(study, write=False)[a.STUDIES[study][3][0]]
+    return {"n": n, "ratio": at, "other": other, "pct": 100 * (at - 1)}[what]
+
+
+def _shaping(study):
+    """analyse.py STUDY's shaping scale: mean |lambda dPhi| / mean |r| over seed 0's audited steps."""
+    a = _analyse()
+    roots, task, _, methods = a.STUDIES[study]
+    got = a.shaping_scale(roots, task, methods[0])
+    assert got is not None, f"{study}: seed 0's audit.jsonl of {methods[0]} is not committed"
+    return got[0]
+
+
+@functools.lru_cache(maxsize=None)
+def _trends(study):
+    return _analyse().grid_trend(study)
+
+
+def _trend(study, axis, what=None):
+    """analyse.py STUDY's trend along AXIS (beta0, lam): n, rho_steps, p_steps, rho_final, p_final;
+    or holm_min, the smallest Holm-adjusted p of all the trend tests."""
+    from protocol import stats as st
+    t = _trends(study)
+    if axis == "holm_min":
+        return min(st.holm([v for ax in t.values() for v in (ax[3], ax[5])]))
+    n, _, rho_s, p_s, rho_f, p_f = t[axis]
+    return {"n": n, "rho_steps": rho_s, "p_steps": p_s, "rho_final": rho_f, "p_final": p_f}[what]
+
+
+def _evals(run, stat, *xs):
+    """One run's evals.csv (RUN: its folder): min, max, count; at STEP; mean A B (steps A..B);
+    first_above X (the step of the first evaluation above X), before_first_above X (the one before it),
+    last_above X, held_above X (the first step from which every evaluation is above X), count_above X."""
+    import csv
+    rows = list(csv.DictReader((ROOT / run / "evals.csv").open()))
+    steps = np.array([int(r["step"]) for r in rows])
+    v = np.array([float(r["return_mean"]) for r in rows])
+    x = [float(s) for s in xs]
+    if stat in ("min", "max"):
+        return float(getattr(v, stat)())
+    if stat == "count":
+        return len(v)
+    if stat == "at":
+        return float(v[steps == int(x[0])][0])
+    if stat == "mean":
+        return float(v[(steps >= x[0]) & (steps <= x[1])].mean())
+    above = np.flatnonzero(v > x[0])
+    if stat == "count_above":
+        return len(above)
+    if stat == "first_above":
+        return int(steps[above[0]])
+    if stat == "before_first_above":
+        return int(steps[above[0] - 1])
+    if stat == "last_above":
+        return int(steps[above[-1]])
+    if stat == "held_above":
+        return int(next(s for i, s in enumerate(steps) if (v[i:] > x[0]).all()))
+    raise KeyError(stat)
+
+
+def _network(run, column, stat=None):
+    """results/diagnosis/doorkey-a2c/network.csv (python results/diagnosis/network.py): RUN's COLUMN,
+    or with RUN = others the min or max of COLUMN over every run but H-A2C seed 123 (pct: x 100)."""
+    import csv
+    rows = {r["run"]: r for r in csv.DictReader((HERE_DIAG / "doorkey-a2c" / "network.csv").open())}
+    if run != "others":
+        return float(rows[run][column])
+    x = [float(r[column]) for k, r in rows.items() if k != "h-a2c/seed123"]
+    got = min(x) if stat.startswith("min") else max(x)
+    return 100 * got if stat.endswith("pct") else got
+
+
+def _cpu(study, method):
+    """The median cpu_s of summary.json over METHOD's seeds in STUDY's folder."""
+    import json
+    a = _analyse()
+    folder = a.method_folder(a.STUDIES[study][0], a.STUDIES[study][1], method)
+    return float(np.median([json.loads((d / "summary.json").read_text())["cpu_s"] for d in folder.glob("seed*")]))
+
+
+@functools.lru_cache(maxsize=None)
+def _dry_run_line():
+    import io
+    import tempfile
+    from contextlib import redirect_stdout
+    from protocol import grid
+    from test_results import committed_runs
+    with tempfile.TemporaryDirectory() as tmp, redirect_stdout(io.StringIO()) as out:
+        assert grid.main(["--protocol", "small", "--dry-run", "--out", str(committed_runs(Path(tmp)))]) == 0
+    line = next(ln for ln in out.getvalue().splitlines() if ln.startswith("finished:"))
+    return re.match(r"finished: (\d+) runs, ([\d.,]+) CPU-hours measured(?: \((\d+) of them record it\))?; "
+                    r"to run: (\d+) runs, about ([\d.,]+) CPU-hours", line).groups()
+
+
+def _dryrun(what):
+    """python run.py --protocol small --dry-run --out results/small (on the committed runs): done, hours,
+    recorded, todo, left."""
+    got = dict(zip(("done", "hours", "recorded", "todo", "left"), _dry_run_line()))[what]
+    return float(got.replace(",", ""))
+
+
+@functools.lru_cache(maxsize=None)
+def _danda_table(task):
+    from scipy import stats
+    from protocol import endpoints as ep
+    here = ROOT / "results" / "danda"
+    def runs(root, method):
+        return [ep.load_run(d) for d in sorted((root / task / method).glob("seed*"))]
+    base = runs(here / "td", "ppo")
+    thr = ep.baseline_threshold(base)
+    out = {}
+    for name, rs in (("ppo", base), ("td", runs(here / "td", "h-ppo")), ("soft", runs(here / "soft", "h-ppo"))):
+        out[name] = (np.array([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in rs]),
+                     np.array([ep.final_score(r.returns) for r in rs]))
+    return out, stats
+
+
+def _danda(task, method, what, other=None):
+    """python results/danda/analyse.py: METHOD (ppo, td, soft) on TASK: steps_median, steps_mean, final,
+    final_sd; or p_steps / p_final, Welch's p of METHOD against OTHER."""
+    cols, stats = _danda_table(task)
+    s, f = cols[method]
+    if what.startswith("p_"):
+        k = 0 if what == "p_steps" else 1
+        return float(stats.ttest_ind(cols[method][k], cols[other][k], equal_var=False).pvalue)
+    return float({"steps_median": np.median(s), "steps_mean": np.mean(s), "final": f.mean(),
+                  "final_sd": f.std(ddof=1)}[what])
+
+
+def _csv(path, args):
+    """A CSV file of the repository: the row whose leading cells are ARGS[:-1], its column ARGS[-1]."""
+    import csv
+    *keys, column = args
+    rows = [r for r in csv.DictReader((ROOT / path).open())
+            if [r[c] for c in list(r)[:len(keys)]] == keys]
+    assert len(rows) == 1, f"{path}: {len(rows)} rows start with {keys}"
+    return float(rows[0][column])
+
+
+SOURCES = {"diagnosis": _diagnosis, "diffs": _diffs, "untimed": _untimed, "seeds": _seeds, "never": _never, "subgoal": _subgoal, "shaping": _shaping,
+           "trend": _trend, "evals": _evals, "network": _network, "cpu": _cpu, "dryrun": _dryrun, "danda": _danda}
+
+
+def source_value(source: str, args: list[str]) -> float:
+    if source.endswith(".csv"):
+        return _csv(source, args)
+    assert source in SOURCES, f"unknown source {source!r}: a CSV path or one of {sorted(SOURCES)}"
+    return float(SOURCES[source](*args))
+
+
+def figure_matches(num: str, bound: str, unit: str, value: float) -> bool:
+    """The figure as written is the value at the figure's own decimals (unit k: thousands, M: millions),
+    or, after a < or >, is bounded by it."""
+    value = value / {"k": 1e3, "M": 1e6}.get(unit, 1.0)
+    num = num.replace(",", "").replace("−", "-")
+    if bound:
+        written = float(num)
+        return {"<": value < written, "<=": value <= written, "≤": value <= written,
+                ">": value > written, ">=": value >= written, "≥": value >= written}[bound]
+    decimals = len(num.split(".")[1]) if "." in num else 0
+    def plain(s: str) -> str:                                  # -0.00 is 0.00
+        return s[1:] if s.startswith("-") and not s.strip("-0.") else s
+    return plain(f"{value:.{decimals}f}") == plain(num)
+
+
+@pytest.mark.parametrize("page,line,num,bound,unit,source,args", list(_all_markers()))
+def test_every_quoted_figure_is_its_source_s_value(page, line, num, bound, unit, source, args):
+    where = f"{page.relative_to(ROOT)}:{line}"
+    assert num is not None, f"{where}: the marker <!-- {source}: ... --> must follow its figure directly"
+    value = source_value(source, args)
+    assert figure_matches(num, bound, unit, value), (
+        f"{where}: says {bound}{num}{unit}, but {source} {', '.join(args)} gives {value!r}")
+
+
+def test_the_figure_markers_bite():
+    """A changed figure fails, a reworded sentence around it does not, and a marker without a figure is found."""
+    src = ("results/small/report/table_tests.csv", ["primary", "MiniGrid-DoorKey-5x5", "a2c→h-a2c", "adj p steps"])
+    value = source_value(*src)
+    ok, off = f"{value:.3f}", f"{value + 0.002:.3f}"
+    for text, good in ((f"p = {ok}<!-- {src[0]}: {', '.join(src[1])} -->", True),
+                       (f"after Holm it is only {ok}<!-- {src[0]}: {', '.join(src[1])} --> now", True),
+                       (f"p = {off}<!-- {src[0]}: {', '.join(src[1])} -->", False)):
+        [(_, num, bound, unit, source, args)] = markers(text)
+        assert figure_matches(num, bound, unit, source_value(source, args)) is good, text
+    [(_, num, *_)] = markers("p is small <!-- diagnosis: a, b, c -->")
+    assert num is None
+    assert figure_matches("57.4", "", "k", 57426.0) and not figure_matches("57.5", "", "k", 57426.0)
+    assert figure_matches("0.001", "<", "", 0.0004) and not figure_matches("0.001", "<", "", 0.002)
+    assert figure_matches("2,541", "", "", 2541.2) and figure_matches("-0.5", "", "", -0.52)
+
+
+# --------------------------------------------------------------------------------------------
+# Claims the pages make about the data as a whole (no single figure to mark)
+# --------------------------------------------------------------------------------------------
+
+def test_every_a2c_and_hp_only_evaluation_of_the_150k_doorkey_probe_is_0(analyse):
     roots, task, _, _ = analyse.STUDIES["doorkey-a2c-150k"]
-    seeds = {}
-    for m in ("a2c", "h-a2c+hp-only"):                   # README: 0 at every evaluation, both
+    for m in ("a2c", "h-a2c+hp-only"):
         got = analyse.runs(roots, task, m)
         assert got and all(len(r.returns) == 21 and not r.returns.any() for r in got), m
-        seeds[m] = len(got)
-    text = f"its {'ten' if seeds['a2c'] == 10 else seeds['a2c']} seeds' 150k runs score 0 at all 21 evaluations"
-    assert text in _readme(), f"README no longer says {text!r}"
 
 
-def test_the_quick_start_quotes_the_spread_of_h_a2c_s_final_scores(analyse):
-    from protocol import endpoints as ep
-    roots, task, _, _ = analyse.STUDIES["doorkey-a2c-150k"]
-    final = np.array([ep.final_score(r.returns) for r in analyse.runs(roots, task, "h-a2c")])
-    text = (f"H-A2C's final scores over the {len(final)} seeds run from {final.min():.2f} to {final.max():.2f} "
-            f"with a median of {np.median(final):.2f}").replace("the 10 seeds", "the ten seeds")
-    assert text in _readme(), f"README's quick start no longer says {text!r}"
-
-
-@pytest.mark.parametrize("study,words", [
-    ("doorkey-a2c-150k", "{pct}% more likely: pi'(a|s) / pi(a|s) = {at:.3f} over the {n} audited decisions after "
-                         "which has_key or door_unlocked rose, and {other:.4f} over all the others"),
-    ("doorkey-a2c", "{pct}% more likely (pi'/pi = {at:.3f} over the {n} audited decisions that did it)"),
-    ("sokoban-ppo", "{pct}% more likely (pi'/pi = {at:.3f} over the {n} audited decisions after which "
-                    "boxes_on_goals rose, and {other:.4f} over all the others)")])
-def test_the_readme_quotes_the_prior_s_push_on_the_subgoal_acts(analyse, study, words):
-    n, at_event, elsewhere = analyse.subgoal_push(study, write=False)[analyse.STUDIES[study][3][0]]
-    text = words.format(pct=f"{100 * (at_event - 1):.1f}", at=at_event, n=n, other=elsewhere)
-    assert text in _readme(), f"README no longer says {text!r}: python results/diagnosis/analyse.py {study}"
-
-
-@pytest.mark.parametrize("study,text", [("lunarlander-ppo", "0.0025 of |r| per audited step"),
-                                        ("doorkey-ppo", "on DoorKey it is 1.0409"),
-                                        ("sokoban-ppo", "0.0451 of |r| per audited step")])
-def test_the_readme_quotes_the_shaping_scale_of_the_committed_audit(analyse, study, text):
-    roots, task, _, methods = analyse.STUDIES[study]
-    got = analyse.shaping_scale(roots, task, methods[0])
-    assert got is not None, f"{study}: seed 0's audit.jsonl of {methods[0]} is not committed"
-    number = re.search(r"\d+\.\d+", text).group()
-    assert f"{got[0]:.4f}" == number, f"{study}: the shaping scale is {got[0]:.4f}, README says {number}"
-    assert text in _readme()
-
-
-def test_the_readme_quotes_the_doorkey_a2c_budget_probe():
-    """The run that set DoorKey-5x5's A2C budget (protocol/grid.py SMALL_TASKS): 0 up to 510k steps."""
+def test_the_dead_network_of_h_a2c_seed_123_answers_every_state_alike():
     import csv
-    path = ROOT / "results" / "diagnosis" / "doorkey-a2c-budget" / "MiniGrid-DoorKey-5x5" / "a2c" / "seed0" / "evals.csv"
-    rows = [(int(r["step"]), float(r["return_mean"])) for r in csv.DictReader(path.open())]
-    first = next(step for step, ret in rows if ret > 0)
-    assert all(ret == 0 for step, ret in rows if step < first)
-    after = dict(rows)
-    text = (f"scored 0 up to {first - 30000} steps, then {after[first]:.2f} at {first} and "
-            f"{after[first + 30000]:.2f} at {first + 30000}")
-    assert text in _readme(), text
+    rows = {r["run"]: r for r in csv.DictReader((HERE_DIAG / "doorkey-a2c" / "network.csv").open())}
+    dead = rows.pop("h-a2c/seed123")
+    assert float(dead["conv_off"]) == 1.0 and float(dead["value_sd"]) == 0.0 and dead["greedy"] == "0 0 0 1600 0 0 0"
+    assert len(rows) == 9 and all(r["collapse_step"] == "nan" for r in rows.values())
 
 
-def _evals_at(folder: Path):
-    import csv
-    rows = list(csv.DictReader((folder / "evals.csv").open()))
-    return np.array([int(r["step"]) for r in rows]), np.array([float(r["return_mean"]) for r in rows])
+def test_seeds_13_and_21_of_a2c_change_their_outcome_with_the_cpu(analyse):
+    roots = {"AVX2": ROOT / "results" / "small", "AVX-512": HERE_DIAG / "doorkey-a2c-avx512"}
+    def returns(root, seed):
+        return next(r for r in analyse.runs(root, "MiniGrid-DoorKey-5x5", "a2c") if r.seed == seed).returns
+    assert returns(roots["AVX2"], 13).any() and not returns(roots["AVX-512"], 13).any()
+    assert not returns(roots["AVX2"], 21).any() and returns(roots["AVX-512"], 21).max() > 0.9
+    assert returns(roots["AVX-512"], 123).max() > 0.9              # A2C's seed 123 learns on AVX-512
 
 
-def _evals(*parts):
-    import csv
-    path = ROOT.joinpath("results", "diagnosis", *parts, "evals.csv")
-    rows = list(csv.DictReader(path.open()))
-    return np.array([int(r["step"]) for r in rows]), np.array([float(r["return_mean"]) for r in rows])
+def test_sokoban_s_widest_difference_of_means_is_h_ppo_against_hp_only(analyse):
+    _, rows = analyse.summarise("sokoban-ppo", write=False)
+    r = {row["method"]: row for row in rows}
+    widest = max(abs(r[a]["final"] - r[b]["final"]) for a in r for b in r)
+    assert widest == pytest.approx(r["h-ppo"]["final"] - r["h-ppo+hp-only"]["final"])
+    assert 1.5 < np.mean([r[m]["final_sd"] for m in r]) / widest < 2.5      # "about twice"
 
 
-def test_the_readme_quotes_the_sokoban_budget_probes():
-    """The runs that set Sokoban-7x7's budget (protocol/grid.py SMALL_TASKS): flat at 300k, PPO to 2M."""
-    lows, highs = zip(*[(v.min(), v.max()) for _, v in
-                        (_evals("sokoban-300k", "Sokoban-7x7", m, "seed0") for m in ("ppo", "a2c", "h-ppo"))])
-    readme = _readme()
-    assert f"evaluated between {min(lows):.2f} and {max(highs):.2f} at every" in readme
-    steps, v = _evals("sokoban-budget", "Sokoban-7x7", "ppo", "seed0")
-    held = next(int(s) for i, s in enumerate(steps) if (v[i:] > -5.5).all())
-    assert f"stayed above -5.5 from {held} steps on" in readme
-    means = [v[(steps >= a) & (steps <= b)].mean() for a, b in
-             ((1_000_000, 1_300_000), (1_350_000, 1_650_000), (1_700_000, 2_000_000))]
-    assert (f"was {means[0]:.2f} over 1.0-1.3M steps, {means[1]:.2f} over 1.35-1.65M and "
-            f"{means[2]:.2f} over 1.7-2.0M") in readme
-
-
-def test_the_readme_quotes_the_sokoban_a2c_probe():
-    """A2C's seed 0 on Sokoban-7x7 run to 2M: flat at the no-box return (one evaluation above -5.5)."""
-    steps, v = _evals("sokoban-budget", "Sokoban-7x7", "a2c", "seed0")
-    above = steps[v > -5.5]
-    readme = " ".join(_readme().split())              # line breaks as spaces
-    assert len(above) == 1 and steps[-1] == 2_000_000
-    assert (f"{len(v) - 1} of its {len(v)} evaluations were at or below -5.5 (the other, "
-            f"{v[v > -5.5][0]:.2f}, at {above[0]} steps)") in readme
-    means = [v[(steps >= a) & (steps <= b)].mean() for a, b in
-             ((1_000_000, 1_300_000), (1_350_000, 1_650_000), (1_700_000, 2_000_000))]
-    assert f"its means were {means[0]:.2f}, {means[1]:.2f} and {means[2]:.2f}" in readme
-
-
-def test_the_readme_quotes_the_sokoban_h_a2c_probe_that_left_the_a2c_pair_out():
-    """H-A2C's seed 0 on Sokoban-7x7 run to 2M: every evaluation at the no-box return (-6 to -5.75)."""
-    steps, v = _evals("sokoban-budget", "Sokoban-7x7", "h-a2c", "seed0")
-    readme = " ".join(_readme().split())
-    assert steps[-1] == 2_000_000 and (v <= -5.5).all()
-    assert f"all {len(v)} of its evaluations lay between {v.min():.2f} and {v.max():.2f}" in readme
-    means = [v[(steps >= a) & (steps <= b)].mean() for a, b in
-             ((1_000_000, 1_300_000), (1_350_000, 1_650_000), (1_700_000, 2_000_000))]
-    assert f"with means of {means[0]:.2f}, {means[1]:.2f} and {means[2]:.2f}" in readme
+def test_no_lunarlander_grid_setting_differs_from_ppo_at_5_percent(analyse):
+    _, rows = analyse.summarise("lunarlander-grids", write=False)
+    h = [r for r in rows if r["method"] != "ppo"]
+    assert len(h) == 13
+    assert min(r["steps80"] for r in h) == next(r["steps80"] for r in h if r["method"] == "h-ppo+beta1")
+    assert max(r["steps80"] for r in h) == next(r["steps80"] for r in h if r["method"] == "h-ppo+beta0.25")
+    assert all(min(r["p_steps"], r["p_final"]) >= 0.05 for r in h)
+    assert [r["method"] for r in h if r["held"] >= 500_000] == ["h-ppo+drop-bheda"]
+    t = analyse.grid_trend("lunarlander-grids")
+    assert min(v for ax in t.values() for v in (ax[3], ax[5])) == t["lam"][5]   # the lambda-final trend
 
 
 NETWORK = ROOT / "results" / "diagnosis" / "network.py"
@@ -356,84 +473,6 @@ def test_a_collapse_is_the_first_window_below_half_the_best_after_it(network):
     assert np.isnan(steady["collapse_step"]) and np.isnan(steady["ret_after"])
 
 
-def test_the_readme_quotes_the_dead_network_of_h_a2c_seed_123():
-    import csv
-    rows = {r["run"]: r for r in csv.DictReader((ROOT / "results" / "diagnosis" / "doorkey-a2c" / "network.csv").open())}
-    dead = rows.pop("h-a2c/seed123")
-    f = {k: float(v) for k, v in dead.items() if k not in ("run", "greedy")}
-    assert f["conv_off"] == 1.0 and f["value_sd"] == 0.0 and dead["greedy"] == "0 0 0 1600 0 0 0"
-    assert len(rows) == 9 and all(r["collapse_step"] == "nan" for r in rows.values())
-    off = [float(r["conv_off"]) for r in rows.values()]
-    sd = [float(r["value_sd"]) for r in rows.values()]
-    for text in (f"at {f['collapse_step']:.0f} steps, the mean training return falls from {f['ret_before']:.3f} "
-                 f"to {f['ret_after']:.3f}, the policy's entropy rises from {f['ent_before']:.3f} to {f['ent_after']:.3f}",
-                 f"explained variance drops from {f['ev_before']:.3f} to {f['ev_after']:.3f}",
-                 f"the logged KL was {f['kl_before']:.4f} nats per decision",
-                 f"have {100 * min(off):.0f}–{100 * max(off):.0f}% of those features off and a value sd of "
-                 f"{min(sd):.3f}–{max(sd):.3f}"):
-        assert text in _readme(), f"README no longer says {text!r}: python results/diagnosis/network.py"
-
-
-def test_the_readme_quotes_two_a2c_seeds_that_changed_their_outcome_with_the_cpu():
-    """README "Long runs": A2C DoorKey seed 13 learns on the AVX2 machine (results/small) and not on the
-    AVX-512 one (results/diagnosis/doorkey-a2c-avx512); seed 21 the other way round."""
-    def returns(root, seed):
-        steps, ret = _evals_at(root / "MiniGrid-DoorKey-5x5" / "a2c" / f"seed{seed}")
-        return dict(zip(steps.tolist(), ret.tolist()))
-    avx2, avx512 = ROOT / "results" / "small", ROOT / "results" / "diagnosis" / "doorkey-a2c-avx512"
-    old13, new13, old21, new21 = returns(avx2, 13), returns(avx512, 13), returns(avx2, 21), returns(avx512, 21)
-    first = min(k for k, v in old13.items() if v > 0)
-    assert old13[first] >= 0.965 and all(v >= 0.965 for k, v in old13.items() if first <= k < 1_000_000)
-    assert not any(new13.values()) and max(new13) == 1_000_000
-    assert not any(old21.values()) and max(new21.values()) > 0.9
-    last = max(k for k, v in old13.items() if v >= 0.965)
-    text = (f"seed 13 scores {old13[first]:.2f} from {first} to {last} steps on the study's AVX2 machine and 0 at "
-            f"every evaluation up to 1M steps on an AVX-512 one, and seed 21 does the reverse")
-    assert text in _readme(), text
-
-
-def test_the_readme_names_the_a2c_seeds_that_never_learn_on_each_machine(analyse):
-    roots = {"AVX2": analyse.STUDIES["doorkey-a2c"][0], "AVX-512": analyse.STUDIES["doorkey-a2c-avx512"][0]}
-    never = {}
-    for cpu, root in roots.items():
-        got = analyse.runs(root, "MiniGrid-DoorKey-5x5", "a2c")
-        assert len(got) == 10, cpu
-        never[cpu] = sorted(r.seed for r in got if not r.returns.any())
-    text = (f"{never['AVX2'][0]} and {never['AVX2'][1]} on AVX2, {never['AVX-512'][0]} and {never['AVX-512'][1]} on AVX-512"
-            if all(len(v) == 2 for v in never.values()) else repr(never))
-    assert text in _readme(), text
-    seed123 = next(r for r in analyse.runs(roots["AVX-512"], "MiniGrid-DoorKey-5x5", "a2c") if r.seed == 123)
-    assert seed123.returns.max() > 0.9                  # "rerun on the machine that ran H-A2C it does"
-
-
-def test_the_readme_quotes_the_cpu_time_of_a2c_on_each_machine(analyse):
-    import json
-    med = {}
-    for cpu, study in (("AVX2", "doorkey-a2c"), ("AVX-512", "doorkey-a2c-avx512")):
-        folder = analyse.method_folder(analyse.STUDIES[study][0], "MiniGrid-DoorKey-5x5", "a2c")
-        med[cpu] = np.median([json.loads((d / "summary.json").read_text())["cpu_s"] for d in folder.glob("seed*")])
-    text = (f"a median of {med['AVX-512']:.0f} CPU-seconds for A2C's ten 1M-step DoorKey runs, against "
-            f"{med['AVX2']:.0f} on AVX2")
-    assert text in _readme(), text
-
-
-def test_the_readme_quotes_sokoban_s_ablation_against_ppo(analyse):
-    """The per-cent changes of the Sokoban bullet, and the differences of the final means it names."""
-    _, rows = analyse.summarise("sokoban-ppo", write=False)
-    r = {row["method"]: row for row in rows}
-    ppo = r["ppo"]["steps80"]
-    hp, hr = (100 * (ppo - r[m]["steps80"]) / ppo for m in ("h-ppo+hp-only", "pbrs-ppo"))
-    text = _readme()
-    assert f"{abs(hp):.1f}% {'sooner' if hp > 0 else 'later'} than PPO" in text
-    assert f"{abs(hr):.1f}% {'sooner' if hr > 0 else 'later'}, with all" in text
-    lead = r["h-ppo"]["final"] - r["ppo"]["final"]
-    widest = max(abs(r[a]["final"] - r[b]["final"]) for a in r for b in r)
-    assert widest == pytest.approx(r["h-ppo"]["final"] - r["h-ppo+hp-only"]["final"])
-    assert f"(4.4% sooner, {lead:.2f} higher)" in text
-    assert f"twice the largest difference between their means ({widest:.2f}, H-PPO against HP only)" in text
-    assert 1.5 < np.mean([r[m]["final_sd"] for m in r]) / widest < 2.5      # "twice"
-
-
 def test_the_grid_trend_ranks_the_runs_of_one_axis_against_its_values(analyse, monkeypatch):
     """grid_trend takes the runs that differ from the full H-variant in one axis only: a dropped
     component, the other axis moved, or a grid value repeating the default (lam0.5 = h-ppo) are
@@ -458,27 +497,3 @@ def test_the_grid_trend_ranks_the_runs_of_one_axis_against_its_values(analyse, m
     assert list(got) == ["beta0"]                         # lam has two values only (0.5, 1): left out
     n, k, rho_steps, _, rho_final, _ = got["beta0"]
     assert (n, k) == (3, 3) and rho_steps == pytest.approx(-1.0) and rho_final == pytest.approx(1.0)
-
-
-def test_the_readme_quotes_lunarlander_s_grids(analyse):
-    """The grid bullet: the trends and their Holm correction, the range of the settings, and the
-    claims made of all of them (no Welch p below 0.05; drop-bheda alone held only at the budget)."""
-    from protocol import stats as st
-    t = analyse.grid_trend("lunarlander-grids")
-    text = _readme()
-    n, _, rho_s, p_s, rho_f, p_f = t["beta0"]
-    assert (f"Over the {n} runs of the beta0 axis (H-PPO's own runs at 0.6 among them), Spearman's rho of the "
-            f"steps to the mark against beta0 is {rho_s:+.2f} (p = {p_s:.2f}), and of the final score "
-            f"{rho_f:+.2f} (p = {p_f:.2f})").replace("is +", "is ").replace("score +", "score ") in text
-    n, _, rho_s, p_s, rho_f, p_f = t["lam"]
-    assert (f"Over the {n} runs of the lambda axis rho is {rho_f:+.2f} (p = {p_f:.2f}) for the final score and "
-            f"{rho_s:+.2f} (p = {p_s:.2f}) for the steps") in text
-    ps = [v for axis in t.values() for v in (axis[3], axis[5])]
-    assert f"takes it to {min(st.holm(ps)):.2f}: a lead" in text and min(ps) == p_f
-    _, rows = analyse.summarise("lunarlander-grids", write=False)
-    h = [r for r in rows if r["method"] != "ppo"]
-    assert len(h) == 13 and "The thirteen H-PPO settings" in text
-    assert min(r["steps80"] for r in h) == next(r["steps80"] for r in h if r["method"] == "h-ppo+beta1")
-    assert max(r["steps80"] for r in h) == next(r["steps80"] for r in h if r["method"] == "h-ppo+beta0.25")
-    assert all(min(r["p_steps"], r["p_final"]) >= 0.05 for r in h)
-    assert [r["method"] for r in h if r["held"] >= 500_000] == ["h-ppo+drop-bheda"]

@@ -3,8 +3,9 @@
 * every code reference ``path.py:LINE (text)`` in the docs names an existing file whose line LINE
   contains ``text`` literally, so the walkthroughs stay correct as the code moves;
 * every "docs/design.md §N" in a ``*.py`` or ``*.md`` file names a section that page has;
-* every citation ``README, "Deviations and readings": <place>`` names a row of that README table,
-  and the docs cite the table in no other form;
+* every citation of a row of docs/deviations.md, ``docs/deviations.md: <place>`` (the docs) or
+  ``README, "Deviations and readings": <place>`` (the code; README's section of that name points to
+  the page), names a row of that table, and the docs cite the table in no other form;
 * no file points at material outside the repository.
 """
 import re
@@ -94,9 +95,11 @@ def test_design_references_name_existing_sections():
     assert not missing, f"these name a section docs/design.md does not have (it has §{sorted(sections)}): {missing}"
 
 
-DEVIATIONS_HEADING = "## Deviations and readings"
-# the one citation form of a row: README, "Deviations and readings": <the row's first cell>
-ROW_CITE = re.compile(r'README,\s+"Deviations and readings":\s+')
+DEVIATIONS = ROOT / "docs" / "deviations.md"
+DEVIATIONS_HEADING = "# Deviations and readings"
+# the two citation forms of a row: docs/deviations.md: <the row's first cell>, or (in the code)
+# README, "Deviations and readings": <the row's first cell>
+ROW_CITE = re.compile(r'(?:README,\s+"Deviations and readings"|docs/deviations\.md):\s+')
 # any mention of the table that does not go on to name a row
 BARE_CITE = re.compile(r'README,\s+(?:deviations\b|"Deviations and readings"(?!:))', re.I)
 
@@ -105,10 +108,10 @@ def _plain(cell: str) -> str:
     return re.sub(r"\s+", " ", cell.replace("`", "").replace("\\|", "|")).strip()
 
 
-def deviation_places(readme: Path = ROOT / "README.md") -> list[str]:
-    """The first cell of every row of README's "Deviations and readings" table."""
-    text = readme.read_text()
-    assert DEVIATIONS_HEADING in text, f"README.md has no {DEVIATIONS_HEADING!r} section"
+def deviation_places(page: Path = DEVIATIONS) -> list[str]:
+    """The first cell of every row of the "Deviations and readings" table (docs/deviations.md)."""
+    text = page.read_text()
+    assert DEVIATIONS_HEADING in text, f"{page.name} has no {DEVIATIONS_HEADING!r} heading"
     section = text.split(DEVIATIONS_HEADING, 1)[1].split("\n## ", 1)[0]
     rows = [line for line in section.splitlines() if line.startswith("|")]
     places = [_plain(re.split(r"(?<!\\)\|", row)[1]) for row in rows[2:]]     # skip header and rule
@@ -134,21 +137,21 @@ def test_deviation_rows_are_unique():
 def test_cited_deviation_rows_exist():
     places = sorted(deviation_places(), key=len, reverse=True)
     cites = list(_row_citations())
-    assert cites, 'no file cites a row as README, "Deviations and readings": <place>'
+    assert cites, 'no file cites a row as docs/deviations.md: <place>'
     # a citation names a row when the text after the colon starts with that row's first cell, followed
     # by something that cannot continue it (punctuation, a space, the end)
     def names_a_row(rest: str) -> bool:
         return any(rest.startswith(p) and not rest[len(p):len(p) + 1].isalnum() for p in places)
 
     missing = [f"{where}: {rest[:70]!r}" for where, rest in cites if not names_a_row(rest)]
-    assert not missing, ("these cite a deviations row that README.md does not have (the text after the colon "
+    assert not missing, ("these cite a deviations row that docs/deviations.md does not have (the text after the colon "
                          f"must start with a row's first cell): {missing}")
 
 
 def test_docs_name_the_deviation_row_they_cite():
     pages = sorted((ROOT / "docs").glob("*.md")) + [ROOT / "README.md"]
     bare = [f"{p.relative_to(ROOT)}: {m.group(0)!r}" for p in pages for m in BARE_CITE.finditer(_flat(p.read_text()))]
-    assert not bare, ('cite a deviations row as README, "Deviations and readings": <the row\'s first cell>, '
+    assert not bare, ('cite a deviations row as docs/deviations.md: <the row\'s first cell>, '
                       f"not the bare table: {bare}")
 
 

@@ -1,7 +1,8 @@
-"""The committed results bundle (results/small, README "Results"): the report rebuilt from the
+"""The committed results bundle (results/small, README "Results", docs/results.md): the report rebuilt from the
 committed run folders gives the committed tables byte for byte, and every committed run is one the
 study's command would have made (same flags as ``--protocol small``, finished, from a commit whose
-numbers the golden runs pin)."""
+numbers the golden runs pin).  The figures docs/results.md and README quote from the report's tables
+and from the dry run are checked by tests/test_diagnosis.py, through the marker beside each."""
 from __future__ import annotations
 
 import json
@@ -153,48 +154,6 @@ def test_the_readme_results_table_is_the_committed_report_table():
     first, end = readme_table(text)
     assert text.splitlines()[first:end] == committed_table(), (
         "README 'Results' differs from results/small/report/table_vs_paper.md: python tests/test_results.py --write")
-
-
-def test_the_readme_quotes_the_holm_adjusted_p_of_the_report():
-    """README "Results" quotes p before and after Holm for H-DQN's final score and PBRS-PPO's steps
-    on DoorKey (Welch and Wilcoxon), the adjusted p of DoorKey's A2C steps endpoint and of RND-PPO's
-    on LunarLander: all from
-    results/small/report/table_tests.csv, so that a Holm family that grows (another pair added)
-    cannot leave the README behind."""
-    import csv
-    import re
-    rows = {(r["Family"], r["Task"], r["Pair"]): r for r in csv.DictReader((BUNDLE / "report" / "table_tests.csv").open())}
-    dqn = rows[("primary", "CartPole-v1", "dqn→h-dqn")]
-    a2c = rows[("primary", "MiniGrid-DoorKey-5x5", "a2c→h-a2c")]
-    rnd = rows[("rnd-ppo", "LunarLander-v2", "ppo→rnd-ppo")]
-    pbrs = rows[("pbrs-ppo", "MiniGrid-DoorKey-5x5", "ppo→pbrs-ppo")]
-    m_pbrs = 3 * sum(fam == "pbrs-ppo" for fam, _, _ in rows)           # three endpoints per task
-    text = re.sub(r"\s+", " ", (ROOT / "README.md").read_text())
-    for quote in (f"three endpoints each, m = {m_pbrs}): Welch's p is {float(pbrs['p Welch steps']):.3f} before and "
-                  f"{float(pbrs['adj p steps']):.3f} after",
-                  f"gives {float(pbrs['p Wilcoxon steps']):.3f} before Holm and {float(pbrs['adj p Wilcoxon steps']):.3f} after",
-                  f"Welch p = {float(dqn['p Welch final']):.3f} before Holm, {float(dqn['adj p final']):.3f} after",
-                  f"adjusted p = {float(a2c['adj p steps']):.3f}, where the paper reports",
-                  f"{float(rnd['adj p steps']):.3f} after Holm in its family of three"):
-        assert quote in text, f"README no longer says {quote!r}: see results/small/report/table_tests.md"
-
-
-def test_the_readme_quotes_the_dry_run_of_the_committed_study(tmp_path, capsys):
-    """README "Where the study stands" quotes what the dry run prints for the committed runs."""
-    import re
-    root = committed_runs(tmp_path)
-    assert grid.main(["--protocol", "small", "--dry-run", "--out", str(root)]) == 0
-    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("finished:"))
-    done, hours, recorded, todo, left = re.match(
-        r"finished: (\d+) runs, ([\d.,]+) CPU-hours measured(?: \((\d+) of them record it\))?; to run: (\d+) runs, "
-        r"about ([\d.,]+) CPU-hours", line).groups()
-    text = re.sub(r"\s+", " ", (ROOT / "README.md").read_text())
-    quotes = [f"{done} runs finished ({hours} CPU-hours measured where recorded"]
-    quotes.append(f"{todo} to run at about {left} CPU-hours" if int(todo) else "and none left to run")
-    if recorded:
-        quotes.append(f"; {recorded} of the runs record it)")
-    for quote in quotes:
-        assert quote in text, f"README no longer says {quote!r}: python run.py --protocol small --dry-run --out results/small"
 
 
 def quick_start_section(text: str) -> str:
