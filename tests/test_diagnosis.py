@@ -314,6 +314,82 @@ def _danda(task, method, what, other=None):
                   "final_sd": f.std(ddof=1)}[what])
 
 
+def _curve(study, method, k):
+    """analyse.py STUDY: METHOD's seed-mean evaluation K (from 0; -1 the last), or its step with K step."""
+    a = _analyse()
+    roots, task, _, _ = a.STUDIES[study]
+    rs = a.runs(roots, task, method)
+    if str(k).endswith("step"):
+        return float(rs[0].steps[int(str(k)[:-4])])
+    return float(np.mean([r.returns[int(k)] for r in rs]))
+
+
+def _landers(study, method, what):
+    """Over METHOD's seeds in STUDY that end at or above the mark: the median first crossing (steps)
+    or the median first evaluation from which the seed holds the mark (held)."""
+    from protocol import endpoints as ep
+    a = _analyse()
+    thr, _ = _summary(study)
+    roots, task, _, _ = a.STUDIES[study]
+    rs = [r for r in a.runs(roots, task, method) if ep.final_score(r.returns) >= thr.value]
+    if what == "held":
+        return float(np.median([a.steps_held(r, thr.value) for r in rs]))
+    return float(np.median([ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0] for r in rs]))
+
+
+def _fallers(study, method, k):
+    """The k-th (from 0) earliest first crossing among METHOD's seeds in STUDY that end below the mark."""
+    from protocol import endpoints as ep
+    a = _analyse()
+    thr, _ = _summary(study)
+    roots, task, _, _ = a.STUDIES[study]
+    got = sorted(ep.steps_to_threshold(r.steps, r.returns, thr.value, r.budget)[0]
+                 for r in a.runs(roots, task, method) if ep.final_score(r.returns) < thr.value)
+    return got[int(k)]
+
+
+def _held_late(study, method, step):
+    """How many of METHOD's seeds in STUDY hold the mark only from STEP or later (or never)."""
+    a = _analyse()
+    thr, _ = _summary(study)
+    roots, task, _, _ = a.STUDIES[study]
+    return sum(a.steps_held(r, thr.value) >= float(step) for r in a.runs(roots, task, method))
+
+
+def _cpu_hours(study):
+    """The CPU-hours (summary.json's cpu_s) of every run in STUDY's folder."""
+    import json
+    return sum(json.loads(f.read_text())["cpu_s"] for f in (HERE_DIAG / study).glob("*/*/seed*/summary.json")) / 3600
+
+
+def _summary_json(run, field):
+    """A run's summary.json (RUN: its folder): one field."""
+    import json
+    return json.loads((ROOT / run / "summary.json").read_text())[field]
+
+
+@functools.lru_cache(maxsize=None)
+def _paper_dry_run():
+    import io
+    import tempfile
+    from contextlib import redirect_stdout
+    from protocol import grid
+    with tempfile.TemporaryDirectory() as tmp, redirect_stdout(io.StringIO()) as out:
+        assert grid.main(["--protocol", "paper", "--dry-run", "--out", tmp]) == 0
+    return out.getvalue()
+
+
+def _paperdry(what, cores=None):
+    """python run.py --protocol paper --dry-run (protocol/speeds.json): total CPU-hours, runs, longest
+    (hours), or cores N (the least wall-clock hours on N cores)."""
+    text = _paper_dry_run()
+    total, runs, longest = re.search(r"estimated CPU time: ([\d.,]+) CPU-hours for (\d+) runs \(longest run ([\d.]+) h\)",
+                                     text).groups()
+    if what == "cores":
+        return float(re.search(rf"on +{int(cores)} cores .*: at least ([\d.,]+) h", text).group(1).replace(",", ""))
+    return float({"total": total, "runs": runs, "longest": longest}[what].replace(",", ""))
+
+
 def _csv(path, args):
     """A CSV file of the repository: the row whose leading cells are ARGS[:-1], its column ARGS[-1]."""
     import csv
@@ -324,7 +400,9 @@ def _csv(path, args):
     return float(rows[0][column])
 
 
-SOURCES = {"diagnosis": _diagnosis, "diffs": _diffs, "untimed": _untimed, "seeds": _seeds, "never": _never, "subgoal": _subgoal, "shaping": _shaping,
+SOURCES = {"diagnosis": _diagnosis, "diffs": _diffs, "untimed": _untimed, "seeds": _seeds, "curve": _curve,
+           "landers": _landers, "fallers": _fallers, "held_late": _held_late, "cpu_hours": _cpu_hours,
+           "summary": _summary_json, "paperdry": _paperdry, "never": _never, "subgoal": _subgoal, "shaping": _shaping,
            "trend": _trend, "evals": _evals, "network": _network, "cpu": _cpu, "dryrun": _dryrun, "danda": _danda}
 
 
