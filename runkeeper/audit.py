@@ -23,11 +23,12 @@ random numbers.  ``python run.py --explain RUN_DIR [--step N | --last K]`` print
 Beside it, ``trace.jsonl`` follows a few whole episodes of sub-env 0 (``TRACE_AT``: the first, and
 the first to start after 50% and after 90% of the budget), every decision of each up to
 ``TRACE_STEPS``: the same records with the whole distributions pi and pi' (DQN's greedy branch: Q and
-Q + beta_t HP), the shaped reward of each step, and a PNG frame of the state where the task renders
-(rendered from a copy of the env where the env can be copied, so that the training env is never
-touched).  ``run.py --explain RUN_DIR --html`` draws one traced episode as a page
-(``runkeeper/explain_view.py``).  It costs a decomposition and a frame per traced step, at most
-``len(TRACE_AT) * TRACE_STEPS`` of them in a run, and changes nothing in audit.jsonl.
+Q + beta_t HP) and every action's terms beta_t w_k h_hat_k(s, a) (``terms``), the shaped reward of
+each step, and a PNG frame of the state where the task renders (rendered from a copy of the env
+where the env can be copied, so that the training env is never touched).  ``run.py --explain
+RUN_DIR --html`` draws the traced episodes as pages (``runkeeper/explain_view.py``).  It costs a
+decomposition and a frame per traced step, at most ``len(TRACE_AT) * TRACE_STEPS`` of them in a run,
+and changes nothing in audit.jsonl.
 """
 from __future__ import annotations
 
@@ -148,7 +149,7 @@ class AuditLog:
             self._next_decision = step + self.every
         if self.trace_live:
             self._trace({**rec, "pi": logp.exp().tolist(), "pi_prior": (logp + d.log_odds[0]).exp().tolist(),
-                         **self._trace_extra(step, frame)})
+                         "terms": d.contrib[0].tolist(), **self._trace_extra(step, frame)})
 
     def greedy_decision(self, step: int, state_id: int, action: int, q: np.ndarray, h_hat: np.ndarray,
                         beta: float, frame=None) -> None:
@@ -171,7 +172,8 @@ class AuditLog:
             self._write(rec)
             self._next_decision = step + self.every
         if self.trace_live:
-            self._trace({**rec, "q": q.tolist(), "score": score.tolist(), **self._trace_extra(step, frame)})
+            self._trace({**rec, "q": q.tolist(), "score": score.tolist(), "terms": contrib.tolist(),
+                         **self._trace_extra(step, frame)})
 
     def trace_reward_due(self, step: int) -> bool:
         """The reward of the step whose decision the trace just recorded."""
