@@ -79,7 +79,7 @@ def explain_main(argv: list[str]) -> int:
     group.add_argument("--step", type=int, help="the records nearest this training step")
     group.add_argument("--last", type=int, default=None, help="the last K records (default 10)")
     group.add_argument("--html", action="store_true", help="write a page for one traced episode (trace.jsonl)")
-    parser.add_argument("--episode", type=int, default=None, help="with --html: the traced episode (default the last)")
+    parser.add_argument("--episode", type=int, default=None, help="with --html: the traced episode (default the first with beta_t > 0)")
     parser.add_argument("--html-out", default=None, metavar="FILE", help="with --html: where (default RUN_DIR/explain.html)")
     ns = parser.parse_args(argv)
     if ns.last is not None and ns.last <= 0:
