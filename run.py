@@ -84,6 +84,8 @@ def explain_main(argv: list[str]) -> int:
     ns = parser.parse_args(argv)
     if ns.last is not None and ns.last <= 0:
         usage_exit(f"--last: must be a positive number of records, got {ns.last}")
+    if ns.step is not None and ns.step < 0:
+        usage_exit(f"--step: must be a training step >= 0, got {ns.step}")
     if ns.html:
         from runkeeper.explain_view import TraceError, write_html
         try:
@@ -128,6 +130,22 @@ def resolve_task(args, task):
     return task
 
 
+def load_task(name: str, get_task):
+    """``get_task(name)``, with a gymnasium id whose package is not installed (``--env HalfCheetah-v5``
+    without MuJoCo) turned into one line naming it (``UsageError``)."""
+    import gymnasium as gym
+
+    from runkeeper.cli import UsageError
+    try:
+        return get_task(name)
+    except (ImportError, gym.error.DependencyNotInstalled) as exc:
+        cause = exc if isinstance(exc, ImportError) else exc.__cause__ or exc.__context__
+        package = getattr(cause, "name", None)
+        what = f"the package {package!r} is missing" if package else "a package is missing"
+        advice = str(exc).splitlines()[0] if str(exc) else f"pip install {package}"
+        raise UsageError(f"--env {name}: {what} ({advice})") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     pre = argparse.ArgumentParser(add_help=False)
@@ -135,10 +153,13 @@ def main(argv: list[str] | None = None) -> int:
     pre.add_argument("--threads", type=int, default=1)
     known, _ = pre.parse_known_args(argv)
 
+    from runkeeper.cli import CommonArgs, UsageError, add_dataclass_args, check_threads, from_namespace, resolve
+    try:
+        check_threads(known.threads)   # before torch starts any: more threads than cores only contend
+    except UsageError as exc:
+        usage_exit(str(exc))
     import torch
-    torch.set_num_threads(max(1, known.threads))
-
-    from runkeeper.cli import CommonArgs, UsageError, add_dataclass_args, from_namespace, resolve
+    torch.set_num_threads(known.threads)
 
     if any(a.startswith("--explain") for a in argv):
         return explain_main(argv)
@@ -170,15 +191,18 @@ def main(argv: list[str] | None = None) -> int:
     if not args.env:
         usage_exit("--env is required; see --help for the tasks")
     from predicates.registry import TaskError, get_task
-    from runkeeper.cli import preflight
+    from runkeeper.cli import planned_steps, preflight
     try:
-        task = resolve_task(args, get_task(args.env))
+        task = resolve_task(args, load_task(args.env, get_task))
         args = resolve(args, task)
         if hasattr(module, "validate"):
             module.validate(args, task)
         preflight(args, task)          # the env's spaces and psi on the first observation, before any file
     except (TaskError, UsageError) as exc:
         usage_exit(str(exc))
+    steps, unit = planned_steps(args)
+    if steps != args.total_steps:      # said at the start: the budget is used in whole units
+        print(f"note: --total-steps {args.total_steps} runs as {steps} agent steps ({unit})", file=sys.stderr)
     try:
         summary = module.train(args, task)
     except UsageError as exc:          # refused at start (the run folder, the checkpoint, --out)

@@ -94,6 +94,9 @@ def validate(args: Args, task) -> None:
                          f" {args.steps_per_update} transitions; raise it or lower --steps-per-update")
     if args.minibatch_size < 1 or args.update_epochs < 1:
         raise UsageError("--minibatch-size/--update-epochs: must be >= 1")
+    if args.minibatch_size > args.steps_per_update:
+        raise UsageError(f"--minibatch-size: {args.minibatch_size} is larger than the batch of --steps-per-update"
+                         f" {args.steps_per_update}; lower it")
     if task.action == "continuous" and args.beta0 > 0 and args.hp_candidates < 2:
         raise UsageError(f"--hp-candidates: the HP resampling needs K >= 2 candidates, got {args.hp_candidates}")
     if args.danda not in ("td", "soft"):

@@ -80,6 +80,9 @@ def validate(args: Args, task) -> None:
                          f" {args.steps_per_update} transitions; raise it or lower --steps-per-update")
     if args.minibatch_size < 1 or args.update_epochs < 1:
         raise UsageError("--minibatch-size/--update-epochs: must be >= 1")
+    if args.minibatch_size > args.steps_per_update:
+        raise UsageError(f"--minibatch-size: {args.minibatch_size} is larger than the batch of --steps-per-update"
+                         f" {args.steps_per_update}; lower it")
 
 
 # ---------------------------------------------------------------------------------------------

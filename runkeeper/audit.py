@@ -209,15 +209,12 @@ class AuditLog:
 
     def load_state_dict(self, state: dict, step: int = 0) -> None:
         """Continue after a checkpoint (of training step ``step``): records written after it are cut
-        off, so none is duplicated.  A checkpoint from before the trace (format 2) traces only the
-        episodes of the ``TRACE_AT`` points still ahead."""
+        off, so none is duplicated."""
         self._next_decision, self._next_reward = state["next_decision"], state["next_reward"]
         if self.fh is not None and state["bytes"] > 0:
             self.fh = self._cut(self.fh, state["bytes"])
-        trace = state.get("trace")
-        if trace is None and self.trace_points:
-            self.tracing, self._traced = False, sum(p <= step for p in self.trace_points)
-        elif trace is not None and self.tfh is not None:
+        trace = state["trace"]
+        if self.tfh is not None:
             self._traced, self.tracing, self._trace_t = trace["traced"], trace["tracing"], trace["t"]
             if trace["bytes"] > 0:
                 self.tfh = self._cut(self.tfh, trace["bytes"])

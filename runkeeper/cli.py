@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import re
 import typing
 from dataclasses import dataclass, field
@@ -28,24 +29,89 @@ def arg(default, help: str, **kw):
     return field(default=default, metadata={"help": help, **kw})
 
 
-#: old argument names still accepted, and read under the new name from old checkpoints and configs
-#: (SAC's --lr is --learning-rate, as in every other algorithm)
+#: an old argument name grid.py still reads as the new one: SAC still accepts --lr for --learning-rate
+#: (algorithms/sac.py), and protocol/grid.py's flag_values must count a job's --lr as learning_rate
 ALIASES = {"lr": "learning_rate"}
 
 #: the range of every float argument (any algorithm's), checked after the defaults are filled in:
-#: name -> (low, high, low included, high included); every float argument must also be finite
+#: name -> (low, high, low included, high included); every float argument must also be finite.
+#: The upper bounds are what the formulas carry in float32 with room to spare, each far above any
+#: value a run could want; the reason for each:
 RANGES = {
-    "lam": (0.0, math.inf, True, False), "beta0": (0.0, math.inf, True, False),
-    "eta": (0.0, math.inf, True, False), "kappa": (0.0, math.inf, True, False),
+    # HR adds lam * (gamma Phi(s') - Phi(s)) with Phi in [0, 1], so |shaping| <= lam per step; at 100
+    # (200x the paper's 0.5) returns and squared value errors stay far inside float32
+    "lam": (0.0, 100.0, True, True),
+    # beta_t * HP with |HP| <= 1 is added to float32 logits that go through exp (softmax): 50 (80x the
+    # paper's 0.6) keeps e^50 ~ 5e21 far below float32's limit (e^88)
+    "beta0": (0.0, 50.0, True, True),
+    # sama's and danda's weights on raw sub-scores that are z-scored before use; 1e6 keeps their
+    # running second moments (squares, float64) finite for any raw score a task gives
+    "eta": (0.0, 1e6, True, True), "kappa": (0.0, 1e6, True, True),
     "gamma": (0.0, 1.0, True, True), "int_gamma": (0.0, 1.0, True, True), "gae_lambda": (0.0, 1.0, True, True),
-    "learning_rate": (0.0, math.inf, False, False), "adam_eps": (0.0, math.inf, False, False),
-    "clip_coef": (0.0, math.inf, False, False), "max_grad_norm": (0.0, math.inf, False, False),
-    "ent_coef": (0.0, math.inf, True, False), "vf_coef": (0.0, math.inf, True, False),
-    "weight_decay": (0.0, math.inf, True, False), "adam_beta1": (0.0, 1.0, True, False),
-    "adam_beta2": (0.0, 1.0, True, False), "int_coef": (0.0, math.inf, True, False),
-    "int_anneal": (0.0, 1.0, True, True), "obs_clip": (0.0, math.inf, False, False),
-    "alpha_init": (0.0, math.inf, False, False), "tau": (0.0, 1.0, False, True),
+    # Adam and RMSprop move each weight by about lr per update: at 1 an initialised weight (|w| < 1)
+    # moves by its own size each update; larger only overflows the weights (1e300 does at once)
+    "learning_rate": (0.0, 1.0, False, True),
+    # the floor of Adam's denominator sqrt(v) + eps: at 1 Adam is already plain SGD at rate lr
+    "adam_eps": (0.0, 1.0, False, True),
+    # PPO's ratio clip [1 - c, 1 + c]: above 1 the lower side is gone, at 10 ratios of 11 pass
+    "clip_coef": (0.0, 10.0, False, True),
+    # a gradient-norm threshold: 1e6 is far above any norm of a run that works, i.e. no clipping
+    "max_grad_norm": (0.0, 1e6, False, True),
+    # weights of loss terms: 1e3 (2000x the defaults) keeps the weighted float32 loss finite
+    "ent_coef": (0.0, 1e3, True, True), "vf_coef": (0.0, 1e3, True, True), "int_coef": (0.0, 1e3, True, True),
+    # L2 decay adds wd * w to each gradient: at 1 it is as large as the weight itself
+    "weight_decay": (0.0, 1.0, True, True), "adam_beta1": (0.0, 1.0, True, False),
+    "adam_beta2": (0.0, 1.0, True, False),
+    "int_anneal": (0.0, 1.0, True, True),
+    # the clip of RND's input z-scores: 1e3 standard deviations is no clip at all
+    "obs_clip": (0.0, 1e3, False, True),
+    # SAC's temperature: alpha * log pi enters the float32 critic targets; 1e3 is 1000x the default
+    "alpha_init": (0.0, 1e3, False, True), "tau": (0.0, 1.0, False, True),
+    # DQN's Boltzmann temperature: Q / tau is a logit; below 1e-3 the draw is greedy already and Q / tau
+    # only nears overflow, above 1e3 it is uniform already
+    "tau_start": (1e-3, 1e3, True, True), "tau_end": (1e-3, 1e3, True, True),
 }
+#: the budget's ceiling: 1000x the largest paper budget (1e7 steps); at this code's few thousand steps
+#: per second it is years of one core
+MAX_TOTAL_STEPS = 10 ** 10
+#: the most sub-envs of a vector env: they step one after another in this process (SyncVectorEnv),
+#: so more add no speed, only memory (each holds its own emulator); 16x the largest default (16)
+MAX_NUM_ENVS = 256
+#: bounds of other whole-number arguments (any algorithm's): name -> (low, high, the reason for high)
+INT_RANGES = {
+    "rnd_embed": (1, 4096, "the RND networks' output width; 32x the paper's 128"),
+    "hp_candidates": (1, 1024, "candidate actions scored per decision; 64x the default"),
+    "num_candidates": (1, 1024, "candidate actions scored per decision; 64x the default"),
+    "update_epochs": (1, 1000, "passes over each rollout; 250x the default"),
+    "updates_per_step": (1, 1000, "gradient updates per env step; 1000x the default"),
+    "audit_records": (1, 10 ** 6, "a record is about 0.3 kB: 1e6 is about 300 MB of audit.jsonl"),
+}
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity), or the machine's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def check_threads(threads: int) -> None:
+    """``--threads`` between 1 and the usable cores: torch starts about two threads per one asked
+    for, and more threads than cores only contend (10000 took a 2-core machine down)."""
+    cores = usable_cores()
+    if not 1 <= threads <= cores:
+        raise UsageError(f"--threads: must be between 1 and the {cores} usable cores of this machine, got {threads}")
+
+
+def bound_text(name: str) -> str:
+    """The allowed values of an argument, for --help ('' where it has no stated bound)."""
+    if name in RANGES:
+        return _interval(*RANGES[name])
+    if name in INT_RANGES:
+        return f"in [{INT_RANGES[name][0]}, {INT_RANGES[name][1]}]"
+    return {"total_steps": f"in [1, {MAX_TOTAL_STEPS:.0e}]", "num_envs": f"in [1, {MAX_NUM_ENVS}]",
+            "threads": "in [1, the usable cores]"}.get(name, "")
 #: the most evaluation episodes a run may ask for: each is an env of its own, built at once
 MAX_EVAL_EPISODES = 1000
 #: seeds are numpy seeds (< 2**32), and evaluation uses seed + 10000 + k
@@ -65,6 +131,10 @@ def check_values(args) -> None:
     flag otherwise.  A NaN slips through a plain comparison (``nan < 0`` is False), hence the test."""
     for f in dataclasses.fields(args):
         value = getattr(args, f.name)
+        if isinstance(value, int) and not isinstance(value, bool) and f.name in INT_RANGES:
+            low, high, why = INT_RANGES[f.name]
+            if not low <= value <= high:
+                raise UsageError(f"--{f.name.replace('_', '-')}: must be in [{low}, {high}] ({why}), got {value}")
         if not isinstance(value, float) or not f.metadata.get("cli", True):
             continue
         flag = "--" + f.name.replace("_", "-")
@@ -72,8 +142,14 @@ def check_values(args) -> None:
             raise UsageError(f"{flag}: must be a finite number, got {value}")
         if f.name in RANGES:
             low, high, low_in, high_in = RANGES[f.name]
-            if not ((low <= value if low_in else low < value) and (value <= high if high_in else value < high)):
-                raise UsageError(f"{flag}: must be {_interval(*RANGES[f.name])}, got {value:g}")
+            fraction = high <= 1.0 and f.name not in ("learning_rate", "adam_eps", "weight_decay")
+            if not (low <= value if low_in else low < value):
+                side = _interval(*RANGES[f.name]) if fraction else f"{'>=' if low_in else '>'} {low:g}"
+                raise UsageError(f"{flag}: must be {side}, got {value:g}")
+            if not (value <= high if high_in else value < high):
+                side = _interval(*RANGES[f.name]) if fraction else \
+                    f"{'<=' if high_in else '<'} {high:g} (the most its formulas carry; see --help)"
+                raise UsageError(f"{flag}: must be {side}, got {value:g}")
 
 
 def same_setting(name: str, saved, now) -> bool:
@@ -173,8 +249,13 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
         raise UsageError(f"--lam: {args.algo} has no reward shaping; use an H-variant or pbrs-ppo to set lambda")
     if args.total_steps is None:
         args.total_steps = task.budget
-    if args.total_steps <= 0:
-        raise UsageError(f"--total-steps: must be a positive number of agent steps, got {args.total_steps}")
+    if not 0 < args.total_steps <= MAX_TOTAL_STEPS:
+        raise UsageError(f"--total-steps: must be a positive number of agent steps up to {MAX_TOTAL_STEPS:.0e}, "
+                         f"got {args.total_steps}")
+    num_envs = getattr(args, "num_envs", 1)
+    if not 1 <= num_envs <= MAX_NUM_ENVS:
+        raise UsageError(f"--num-envs: must be between 1 and {MAX_NUM_ENVS} (the envs step one after another "
+                         f"in this process), got {num_envs}")
     if args.eval_every is None:
         # the task's interval; a budget shorter than ten intervals (quick runs) evaluates ten times
         args.eval_every = task.eval_every if args.total_steps >= 10 * task.eval_every else max(1, args.total_steps // 10)
@@ -196,10 +277,12 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
         raise UsageError("--resume and --fresh: choose one (continue the checkpoint, or start over)")
     if args.audit_records < 1:
         raise UsageError(f"--audit-records: must be >= 1, got {args.audit_records}")
-    if args.threads < 1:
-        raise UsageError(f"--threads: must be >= 1, got {args.threads}")
+    check_threads(args.threads)
     try:
         drop = [d.strip() for d in args.drop.split(",") if d.strip()]
+        twice = sorted({d for d in drop if drop.count(d) > 1})
+        if twice:
+            raise UsageError(f"--drop: {', '.join(twice)} named twice; name each component once")
         args.weights_v = tuple(prior_weights(_parse_floats(args.weights, "--weights"), drop or None).tolist())
         if args.alpha:
             n = len(task.predicate_names)
@@ -236,6 +319,8 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls, skip: tuple[str, ..
         if typing.get_origin(typ) is typing.Union:
             typ = next(t for t in typing.get_args(typ) if t is not type(None))
         help_ = f.metadata.get("help", "")
+        if bound_text(f.name):
+            help_ += f"; {bound_text(f.name)}"
         names = (flag, *f.metadata.get("aliases", ()))           # e.g. SAC's old --lr
         if typ is bool:
             parser.add_argument(*names, dest=f.name, action=argparse.BooleanOptionalAction, default=f.default,
@@ -279,9 +364,53 @@ def preflight(args: CommonArgs, task) -> None:
         if task.network == "cnn" and (len(obs.shape) != 3 or min(obs.shape[:2]) < 36):
             raise UsageError(f"--env {task.name}: the CNN of Sec. IV-D needs images of at least 36x36 pixels "
                              f"(height, width, channels), got shape {obs.shape}")
+        if hasattr(args, "buffer_size"):
+            check_replay_memory(args, obs, act)
         try:
             env.reset(seed=args.seed)
         except PredicateError as exc:
             raise UsageError(f"{exc} (first observation, seed {args.seed})") from None
     finally:
         env.close()
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation: MemAvailable of /proc/meminfo, else the free
+    physical pages (sysconf), else None (unknown: nothing is refused)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_replay_memory(args, obs_space, action_space) -> None:
+    """Refuse a replay memory that cannot fit: its bytes (``runkeeper.replay.replay_bytes``, the rows
+    the budget can fill) against the memory available now, before the run allocates it."""
+    from runkeeper.replay import replay_bytes
+    need = replay_bytes(args.buffer_size, getattr(args, "num_envs", 1), obs_space, action_space, args.total_steps)
+    free = available_memory()
+    if free is not None and need > free:
+        raise UsageError(f"--buffer-size {args.buffer_size}: the replay memory needs about {need / 2**20:,.0f} MiB "
+                         f"and {free / 2**20:,.0f} MiB are available (MemAvailable); lower --buffer-size or "
+                         "--total-steps, or free memory")
+
+
+def planned_steps(args) -> tuple[int, str]:
+    """The agent steps a run will take for its ``--total-steps`` and the unit it takes them in: PPO
+    and RND-PPO use the budget in whole updates of ``steps_per_update``, A2C in whole rollouts of
+    ``num_envs x num_steps`` (both round down), DQN and SAC in vector steps of ``num_envs`` (up)."""
+    total = int(args.total_steps)
+    if hasattr(args, "steps_per_update"):
+        unit, what = int(args.steps_per_update), f"whole updates of --steps-per-update {args.steps_per_update}"
+        return total // unit * unit, what
+    if hasattr(args, "num_steps"):
+        unit = int(args.num_envs) * int(args.num_steps)
+        return total // unit * unit, f"whole rollouts of {args.num_envs} envs x {args.num_steps} steps"
+    unit = int(getattr(args, "num_envs", 1))
+    return -(-total // unit) * unit, f"vector steps of {unit} envs"

@@ -16,20 +16,24 @@ What it holds: the run folder and its logs (``runkeeper.runlog.Run``), the audit
 (``keeper.audit``, ``runkeeper.audit.Audit``), checkpoints with resumption, the signal handler and
 the non-finite guard.
 
-The order at start is what keeps a run folder from damage: the room on ``--out``; the folder's state,
-read only (a finished or failed run is refused unless ``--fresh``); the folder's lock (``.lock``, one
-process per folder); for a continuation, checkpoint.pt read and its settings compared; the stale
-``.*.tmp`` files of a writer killed mid-write removed; and only then the Run, which deletes old files
-(a fresh start) and writes config.json.  run.py has checked the arguments and the env before.
+The order at start is what keeps a run folder from damage: the room on ``--out`` (a checkpoint
+already in the folder counts as one of the two it must hold); the folder's state, read only (a
+finished or failed run is refused unless ``--fresh``, and so is a run file that is not a file); the
+folder's lock (``.lock``, one process per folder); for a continuation, checkpoint.pt verified (its
+sha256), read and its settings compared, and the logs held against it (``runlog.check_logs``:
+evals.csv must hold the evaluations the checkpoint counts); the stale ``.*.tmp`` files of a writer
+killed mid-write removed; and only then the Run, which deletes old files (a fresh start) and writes
+config.json.  run.py has checked the arguments and the env before.
 
-Checkpoints (``checkpoint.pt``, written atomically) carry every part's ``state_dict`` (networks,
-optimisers, the HP hook's normaliser and memory, replay buffers, running normalisers), the global
-random generators and the named numpy generators in ``rngs``, the pickled envs where they can be
-restored exactly, the logs' state, the audit trail's length and whatever loop variables the
-algorithm passes to ``maybe_save``.  A continuation must use the same arguments except those in
-``RESUME_FREE``; it restores the random state last, so nothing drawn before it shifts the stream,
-and so continues bit for bit where the envs can be saved (classic control, MiniGrid, Sokoban).  ALE,
-Box2D and procgen envs cannot: their episodes restart, seeded with ``seed + step``.
+Checkpoints (``checkpoint.pt``, written atomically behind a checksum header) carry every part's
+``state_dict`` (networks, optimisers, the HP hook's normaliser and memory, replay buffers, running
+normalisers), the global random generators and the named numpy generators in ``rngs``, the pickled
+envs where they can be restored exactly, the logs' state, the audit trail's length and whatever
+loop variables the algorithm passes to ``maybe_save``.  A continuation must use the same arguments
+except those in ``RESUME_FREE``; it restores the random state last, so nothing drawn before it
+shifts the stream, and so continues bit for bit where the envs can be saved (classic control,
+MiniGrid, Sokoban).  ALE, Box2D and procgen envs cannot: their episodes restart, seeded with
+``seed + step``.
 """
 from __future__ import annotations
 
@@ -47,21 +51,21 @@ import torch.nn as nn
 
 from hp_hr.potential import PredicateError, vector_phi
 from runkeeper.audit import Audit
-from runkeeper.checkpoint import (NonFiniteError, SignalFlag, check_finite, check_output_dir, env_state,
-                                  load_checkpoint, rng_state, save_checkpoint, set_env_state, set_rng_state)
-from runkeeper.cli import ALIASES, UsageError, same_setting
+from runkeeper.checkpoint import (CHECKPOINT_FILE, CheckpointError, NonFiniteError, SignalFlag, check_finite,
+                                  check_output_dir, env_state, load_checkpoint, rng_state, save_checkpoint,
+                                  set_env_state, set_rng_state)
+from runkeeper.cli import UsageError, same_setting
 from runkeeper.files import FolderBusy, FolderLock, remove_stale_temporaries
-from runkeeper.runlog import Run, folder_state, run_dir
+from runkeeper.runlog import TRAIN_FIELDS, Run, check_logs, folder_state, run_dir
 
 CHECKPOINT_FORMAT = 3          # 3: episode statistics in the envs (RecordEpisodeStatistics), evals.csv 8 columns
-#: older formats ``resume`` still reads: 2 is migrated by ``from_format_2``
-READABLE_FORMATS = (2, CHECKPOINT_FORMAT)
 #: arguments a continuation may change: they alter nothing that is computed
 RESUME_FREE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "out", "audit", "audit_records",
                "track", "capture_video")
 LOG_BYTES = 64 * 2 ** 20
 #: what stops a run during training and marks it failed (summary.json, exit 1): a non-finite number,
-#: predicates that break their contract after the first observation, a disk that fills up
+#: predicates that break their contract after the first observation, a disk that fills up (a failed
+#: checkpoint write is an OSError too: ``save_checkpoint`` turns torch's RuntimeError into one)
 RUN_FAILURES = (NonFiniteError, PredicateError, OSError)
 
 
@@ -97,16 +101,19 @@ class Keeper:
         check_capture(args, task)                         # --capture-video: the task must render, moviepy installed
         self.parts = {k: v for k, v in parts.items() if v is not None}
         self.rngs = dict(rngs or {})
-        # fail now, not hours later: --out must be writable and hold two checkpoints and the logs
+        # fail now, not hours later: --out must be writable and hold two checkpoints and the logs; a
+        # checkpoint already in the run folder is one of the two (the next write replaces it)
+        folder = run_dir(args.out, task.name, args.algo, args.seed, getattr(args, "tag", ""))
         needed = sum(part_bytes(p, args.total_steps) for p in self.parts.values())
+        old = folder / CHECKPOINT_FILE
+        held = min(old.stat().st_size, needed) if old.is_file() else 0
         try:
-            check_output_dir(args.out, (2 * needed if args.checkpoint_every > 0 else 0) + LOG_BYTES)
+            check_output_dir(args.out, (2 * needed - held if args.checkpoint_every > 0 else 0) + LOG_BYTES)
         except OSError as exc:                                    # PermissionError included
             raise UsageError(str(exc)) from None
         # the run folder: read first (a finished or failed run is refused, nothing is touched), then
         # locked against a second process, read again, and a continuation's settings compared with
         # the checkpoint's; only then does the Run delete old files and write config.json
-        folder = run_dir(args.out, task.name, args.algo, args.seed, getattr(args, "tag", ""))
         folder_state(folder, args)
         try:
             self.lock = FolderLock(folder)
@@ -116,6 +123,8 @@ class Keeper:
         try:
             resuming = folder_state(folder, args)
             self._ckpt = self._read_checkpoint(folder) if resuming else None
+            if resuming:                                          # the logs must be the checkpoint's
+                check_logs(folder, self._ckpt["step"], self._ckpt["run"], TRAIN_FIELDS + tuple(metrics))
             remove_stale_temporaries(folder)                      # left by a process killed mid-write
             self.run = Run(args, task, metrics=metrics, resuming=resuming)
             self.audit = Audit(args, self.run.dir, task, envs, hook, resume=resuming, candidates=candidates)
@@ -211,10 +220,12 @@ class Keeper:
         path = folder / "checkpoint.pt"
         try:      # to the CPU, where RNG states must be; each part's load_state_dict moves it to its device
             ckpt = load_checkpoint(folder, "cpu")
-        except Exception as exc:                          # noqa: BLE001 -- a truncated or foreign file
+        except CheckpointError as exc:                    # zeroed, cut short, changed, no checksum header
+            raise UsageError(f"--resume: {path} cannot be read ({exc}); start over with --fresh") from None
+        except Exception as exc:                          # noqa: BLE001 -- intact bytes that do not unpickle
             raise UsageError(f"--resume: {path} cannot be read ({type(exc).__name__}); start over with --fresh") from None
         readable = isinstance(ckpt, dict) and isinstance(ckpt.get("args"), dict)
-        if not readable or ckpt.get("format") not in READABLE_FORMATS:
+        if not readable or ckpt.get("format") != CHECKPOINT_FORMAT:
             raise UsageError(f"--resume: {path} was written by another version of this code (checkpoint "
                              "format differs); start over with --fresh")
         diff = self.differing_settings(self.args, ckpt["args"])
@@ -226,11 +237,9 @@ class Keeper:
 
     @classmethod
     def differing_settings(cls, args, saved: dict) -> list[tuple[str, object, object]]:
-        """(name, saved, now) for each argument outside ``RESUME_FREE`` that differs from a checkpoint's.
-        Names a checkpoint may hold from before a rename (SAC's ``lr``) are read under the new name; an
-        argument the checkpoint does not know (added to the code since) must be at its default."""
+        """(name, saved, now) for each argument outside ``RESUME_FREE`` that differs from a checkpoint's;
+        an argument the checkpoint does not know (added to the code since) must be at its default."""
         mine = cls._fingerprint(args)
-        saved = {ALIASES.get(k, k): v for k, v in saved.items()}
         defaults = {f.name: f.default for f in dataclasses.fields(args)}
         return [(k, saved.get(k, defaults.get(k)), mine[k]) for k in sorted(mine)
                 if not same_setting(k, saved.get(k, defaults.get(k)), mine[k])]
@@ -248,8 +257,6 @@ class Keeper:
         loop, step = dict(ckpt["loop"]), ckpt["step"]
         run_state = ckpt["run"]
         restarted = not set_env_state(self.envs, ckpt["envs"])
-        if ckpt["format"] == 2 and not restarted:
-            from_format_2(self.envs, run_state)
         if restarted:
             print(f"note: the envs of {self.task.name} cannot be saved; resuming at step {step} with freshly "
                   "reset episodes (the continuation is not bit-identical)", file=sys.stderr)
@@ -301,25 +308,3 @@ class Keeper:
             self.run.tracker.close()
         self.lock.release()
 
-
-def from_format_2(envs, run_state: dict) -> None:
-    """Continue a checkpoint of format 2 (before gymnasium's ``RecordEpisodeStatistics``) whose envs
-    were restored: they were built without the statistics layer, and the running return and length
-    of each sub-env's episode were kept in the run state (``ep_ret``, ``ep_len``).  Each restored
-    env gets the layer where ``Task.make_env`` now puts it, under the predicate wrapper, holding
-    those counts, so the episodes that were running finish in train.csv as they would have.  (Where
-    the envs could not be restored, their episodes restarted and the counts are dropped, as before.)"""
-    import gymnasium as gym
-
-    from hp_hr.potential import PredicateWrapper
-    returns, lengths = run_state.get("ep_ret"), run_state.get("ep_len")
-    for i, env in enumerate(envs.envs):
-        host = env if isinstance(env, PredicateWrapper) else None
-        stats = gym.wrappers.RecordEpisodeStatistics(host.env if host is not None else env)
-        stats.episode_start_time = 0.0          # (only the episode's seconds, which train.csv does not log)
-        if returns is not None:
-            stats.episode_returns, stats.episode_lengths = float(returns[i]), int(lengths[i])
-        if host is not None:
-            host.env = stats
-        else:
-            envs.envs[i] = stats

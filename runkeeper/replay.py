@@ -29,6 +29,21 @@ class Batch(NamedTuple):
     extras: dict             # the ``extras`` fields             {name: [B]}
 
 
+#: the float fields the H-variants keep beside each transition (DQN's and SAC's ``extras``)
+HP_EXTRAS = ("reward", "phi_s", "phi_next", "violation")
+
+
+def replay_bytes(capacity: int, num_envs: int, obs_space: spaces.Box, action_space: spaces.Space,
+                 total_steps: int, extras: int = len(HP_EXTRAS)) -> int:
+    """The bytes a ``ReplayBuffer`` fills in a run of ``total_steps``, without allocating it: its
+    arrays' rows (at most those the budget reaches), with ``extras`` float fields per transition."""
+    rows = max(2, math.ceil(capacity / num_envs))
+    rows = min(rows, math.ceil(total_steps / num_envs) + 1)
+    obs = int(np.prod(obs_space.shape)) * np.dtype(obs_space.dtype).itemsize
+    act = 4 if isinstance(action_space, spaces.Discrete) else int(np.prod(action_space.shape)) * 4
+    return rows * num_envs * (obs + act + 4 + 1 + 1 + 4 * extras)
+
+
 class ReplayBuffer:
     """A ring buffer of ``capacity`` transitions from ``num_envs`` streams (see the module docstring)."""
 

@@ -78,14 +78,6 @@ class CsvLog:
         self.fields = tuple(fields)
         self.path = Path(path)
         new = not path.exists() or path.stat().st_size == 0
-        # a file an earlier version wrote with fewer columns (evals.csv had six before eval_steps and
-        # eval_s) is widened at the first write, not here: a refused resume leaves the folder as it was
-        self._narrow = 0
-        if not new:
-            with open(path, newline="") as fh:
-                header = tuple(next(csv.reader(fh), ()))
-            if header != self.fields and header == self.fields[:len(header)]:
-                self._narrow = len(header)
         self.fh = open(path, "a", newline="")
         if new:
             self._write(self.fields)
@@ -97,22 +89,15 @@ class CsvLog:
         self.fh.flush()
 
     def row(self, **values) -> None:
-        if self._narrow:
-            self.truncate_after(math.inf)
         self._write([_fmt(values.get(f, "")) for f in self.fields])
 
     def truncate_after(self, step: float) -> None:
-        """Drop rows whose step exceeds ``step`` (rows written after the last checkpoint); a narrow
-        file is rewritten with the full header, its old rows' new fields left empty."""
+        """Drop rows whose step exceeds ``step`` (rows written after the last checkpoint)."""
         self.fh.close()
         with open(self.path, newline="") as fh:
             rows = list(csv.reader(fh))
         # a row cut short by a kill has the wrong number of fields: drop it with the rest
         keep = [rows[0]] + [r for r in rows[1:] if len(r) == len(rows[0]) and int(r[0]) <= step]
-        if self._narrow:
-            pad = [""] * (len(self.fields) - self._narrow)
-            keep = [list(self.fields)] + [r + pad for r in keep[1:]]
-            self._narrow = 0
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerows(keep)
         atomic_write(self.path, lambda fh: fh.write(buf.getvalue().encode()))
@@ -191,12 +176,61 @@ def folder_state(folder: Path, args: Any) -> bool:
         kept = "; its last good checkpoint is kept" if (folder / CHECKPOINT_FILE).exists() else ""
         raise UsageError(f"--out: {folder} holds a run that ended with status {status!r} (see its "
                          f"summary.json{kept}); pass --fresh to start over")
+    # the run's own files must be files: one that is a folder (or a socket...) would stop the start half
+    # way, after the others were removed (a fresh start) or read (a continuation)
+    for name in RUN_FILES + ("config.json",):
+        path = folder / name
+        if path.exists() and not path.is_file():
+            raise UsageError(f"--out: {path} is not a file; move it away (the run keeps its files there)")
     # a checkpoint without summary.json is an interrupted run: continue it unless --fresh
     resuming = (folder / CHECKPOINT_FILE).is_file() and not fresh
     if getattr(args, "resume", False) and not resuming:
         raise UsageError(f"--resume: {folder} has no checkpoint to resume from")
     return resuming
 
+
+
+def _log_steps(path: Path, fields: Sequence[str]) -> list[int]:
+    """The steps of a log's rows (rows cut short by a kill skipped, as ``truncate_after`` does);
+    ``UsageError`` naming the file and line for a header or a step that cannot be read."""
+    from runkeeper.cli import UsageError
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise UsageError(f"--resume: {path} cannot be read ({type(exc).__name__}); start over with --fresh") from None
+    if not rows or tuple(rows[0]) != tuple(fields):
+        raise UsageError(f"--resume: {path} has the header {','.join(rows[0]) if rows else '(none)'!r}, expected "
+                         f"{','.join(fields)!r}; start over with --fresh")
+    steps = []
+    for line, r in enumerate(rows[1:], start=2):
+        if len(r) != len(fields):
+            continue
+        try:
+            steps.append(int(r[0]))
+        except ValueError:
+            raise UsageError(f"--resume: {path} line {line}: the step {r[0]!r} is not a whole number; delete that "
+                             "row, or start over with --fresh") from None
+    return steps
+
+
+def check_logs(folder: Path, step: int, run_state: dict, train_fields: Sequence[str]) -> None:
+    """A continuation's logs against its checkpoint (taken at ``step``), read only: evals.csv must
+    hold the evaluations the checkpoint counts, train.csv must exist, and every row's step must
+    read; otherwise ``UsageError`` (one line), since the resumed run would finish with a curve
+    that starts late or a log it cannot rewrite."""
+    from runkeeper.cli import UsageError
+    folder = Path(folder)
+    expected = [int(s) for s, _ in run_state["eval_history"]]
+    for name, fields in (("evals.csv", EVAL_FIELDS), ("train.csv", tuple(train_fields))):
+        if not (folder / name).is_file():
+            raise UsageError(f"--resume: {folder / name} is missing, but the checkpoint continues at step {step}; "
+                             "restore it, or start over with --fresh")
+        steps = _log_steps(folder / name, fields)
+        if name == "evals.csv" and [s for s in steps if s <= step][:len(expected)] != expected:
+            have = len([s for s in steps if s <= step])
+            raise UsageError(f"--resume: {folder / name} holds {have} evaluations up to step {step} where the "
+                             f"checkpoint counts {len(expected)}; restore it, or start over with --fresh")
 
 
 def _rounded(x: float) -> float | None:
@@ -288,10 +322,10 @@ class Run:
         self.eval_history = [tuple(x) for x in state["eval_history"]]
         if self.stopper is not None and state["stopper"] is not None:
             vars(self.stopper).update(state["stopper"])
-        self.should_stop = state.get("should_stop", False)          # early stopping fired at the checkpoint
-        self.early_stopped = state.get("early_stopped", False)
+        self.should_stop = state["should_stop"]                     # early stopping fired at the checkpoint
+        self.early_stopped = state["early_stopped"]
         self._elapsed_before = state["elapsed"]
-        self._cpu_before = state.get("cpu", float("nan"))           # nan: a checkpoint from before cpu_s
+        self._cpu_before = state["cpu"]
         for log in (self.evals, self.train):
             log.truncate_after(step)
         self._last_step = step

@@ -239,6 +239,57 @@ CASES: list[Case] = [
 ]
 
 
+#: rows checked like ``CASES`` and not yet in README's table (``readme_table`` renders ``CASES`` only):
+#: they join ``CASES`` when the table gets their rows
+NEW_CASES: list[Case] = [
+    # ---- values the formulas cannot carry, refused before --fresh deletes anything -----------------
+    Case("beta0 beyond what the logits carry, with --fresh", base("--beta0", "1e308", "--fresh"), 2,
+         "--beta0: must be <= 50"),
+    Case("lambda beyond what the returns carry, with --fresh", base("--lam", "1e308", "--fresh"), 2,
+         "--lam: must be <= 100"),
+    Case("a learning rate beyond 1, with --fresh", base("--learning-rate", "1e300", "--fresh"), 2,
+         "--learning-rate: must be <= 1"),
+    Case("an RND embedding of width 0", ("--algo", "rnd-ppo", "--env", "CartPole-v1", "--rnd-embed", "0", "--fresh",
+                                         "--quiet", "--out", "{out}"), 2, "--rnd-embed: must be in [1, 4096]"),
+    # ---- counts bounded by the machine -----------------------------------------------------------
+    Case("--threads far above the cores", base("--threads", "100000"), 2, "--threads: must be between 1 and the"),
+    Case("a budget beyond the ceiling", base("--total-steps", "99999999999999999999"), 2,
+         "--total-steps: must be a positive number of agent steps up to 1e+10"),
+    Case("more envs than the cap", PPO + ["--num-envs", "100000"], 2, "--num-envs: must be between 1 and 256"),
+    Case("a replay memory that cannot fit", base("--buffer-size", "10000000", "--total-steps", "10000000"), 2,
+         "the replay memory needs about 401 MiB and 100 MiB are available", setup="small_memory"),
+    # ---- silent accepts --------------------------------------------------------------------------
+    Case("a PPO minibatch larger than the batch", PPO + ["--minibatch-size", "4096"], 2,
+         "--minibatch-size: 4096 is larger than the batch of --steps-per-update 2048"),
+    Case("the same component dropped twice", base("--drop", "sama,sama"), 2, "--drop: sama named twice"),
+    Case("--explain --step negative", ("--explain", "{run}", "--step", "-5"), 2, "--step: must be a training step >= 0"),
+    Case("a gymnasium id whose package is missing (HalfCheetah-v5 without MuJoCo)",
+         ("--algo", "sac", "--env", "HalfCheetah-v5", "--quiet", "--out", "{out}"), 2,
+         "--env HalfCheetah-v5: the package 'mujoco' is missing", setup="no_mujoco"),
+    # ---- a checkpoint or logs that do not hold up ----------------------------------------------------
+    Case("a folder named checkpoint.pt", base(), 2, "checkpoint.pt is not a file", folder="interrupted",
+         setup="checkpoint_dir"),
+    Case("a folder named checkpoint.pt, with --fresh", base("--fresh"), 2, "checkpoint.pt is not a file",
+         folder="interrupted", setup="checkpoint_dir"),
+    Case("a checkpoint of zeros", base(), 2, "checkpoint.pt cannot be read (its first bytes are zeros)",
+         folder="interrupted", setup="zero_checkpoint"),
+    Case("64 zeroed bytes inside a checkpoint", base(), 2, "cannot be read (the checksum does not match",
+         folder="interrupted", setup="zero_64"),
+    Case("a checkpoint without a checksum (plain torch.save)", base(), 2, "cannot be read (no checksum header",
+         folder="interrupted", setup="plain_checkpoint"),
+    Case("resuming after evals.csv was deleted", base(), 2, "evals.csv is missing, but the checkpoint continues at "
+         "step 100", folder="interrupted", setup="no_evals"),
+    Case("resuming with rows cut from evals.csv", base(), 2, "holds 5 evaluations up to step 100 where the "
+         "checkpoint counts 6", folder="interrupted", setup="short_evals"),
+    Case("resuming with a garbage row in evals.csv", base(), 2, "line 4: the step 'abc' is not a whole number",
+         folder="interrupted", setup="garbage_evals_row"),
+    # ---- failures during training --------------------------------------------------------------------
+    Case("a checkpoint write that torch reports as RuntimeError", base("--checkpoint-every", "100", "--seed", "1"), 1,
+         "writing the checkpoint failed (PytorchStreamWriter failed writing file data/0: file write failed)",
+         setup="torch_write_fails"),
+]
+
+
 # --------------------------------------------------------------------------------------------
 # Running a row
 # --------------------------------------------------------------------------------------------
@@ -305,8 +356,8 @@ def _setup(name: str, tmp: Path, out: Path, target: Path, monkeypatch) -> None:
     elif name == "garbage_checkpoint":
         (target / "checkpoint.pt").write_bytes(b"not a torch file")
     elif name == "old_checkpoint":
-        import torch
-        torch.save({"format": 1, "args": {}}, target / "checkpoint.pt")
+        from runkeeper.checkpoint import save_checkpoint
+        save_checkpoint(target, {"format": 1, "args": {}})
     elif name == "lock_held":
         import fcntl
         fd = os.open(target / ".lock", os.O_RDWR | os.O_CREAT)
@@ -326,6 +377,44 @@ def _setup(name: str, tmp: Path, out: Path, target: Path, monkeypatch) -> None:
         odd = run_dir(tmp / "odd", "CartPole-v1", "h-dqn", 0)
         shutil.copytree(target, odd)
         (odd / "summary.json").write_text("[]")
+    elif name == "small_memory":
+        from runkeeper import cli
+        monkeypatch.setattr(cli, "available_memory", lambda: 100 * 2 ** 20)
+    elif name == "no_mujoco":                     # as if MuJoCo were not installed (it is not, here)
+        monkeypatch.setitem(sys.modules, "mujoco", None)
+        for mod in [m for m in sys.modules if m.startswith("gymnasium.envs.mujoco")]:
+            monkeypatch.delitem(sys.modules, mod)
+    elif name == "checkpoint_dir":
+        (target / "checkpoint.pt").unlink()
+        (target / "checkpoint.pt").mkdir()
+    elif name == "zero_checkpoint":
+        ckpt = target / "checkpoint.pt"
+        ckpt.write_bytes(bytes(ckpt.stat().st_size))
+    elif name == "zero_64":
+        ckpt = target / "checkpoint.pt"
+        data = bytearray(ckpt.read_bytes())
+        at = next(i for i in range(len(data) // 2, len(data), 64) if all(data[i:i + 64]))   # no zero byte there
+        data[at:at + 64] = bytes(64)
+        ckpt.write_bytes(bytes(data))
+    elif name == "plain_checkpoint":
+        import torch
+
+        from runkeeper.checkpoint import load_checkpoint
+        torch.save(load_checkpoint(target), target / "checkpoint.pt")
+    elif name == "no_evals":
+        (target / "evals.csv").unlink()
+    elif name in ("short_evals", "garbage_evals_row"):
+        lines = (target / "evals.csv").read_text().splitlines(keepends=True)
+        assert lines[3].startswith("40,")                    # the header, then steps 0, 20, 40, ...
+        lines[3] = "abc" + lines[3][2:] if name == "garbage_evals_row" else ""
+        (target / "evals.csv").write_text("".join(lines))
+    elif name == "torch_write_fails":
+        from runkeeper import checkpoint
+
+        def fails(obj, fh, *a, **k):                  # what torch raises when the disk fills mid-write
+            fh.write(b"part of a checkpoint")
+            raise RuntimeError("PytorchStreamWriter failed writing file data/0: file write failed")
+        monkeypatch.setattr(checkpoint.torch, "save", fails)
     elif name.startswith("disk_full"):
         from runkeeper import files
         real, everything = files.os.fsync, name == "disk_full_everything"
@@ -344,7 +433,7 @@ def _setup(name: str, tmp: Path, out: Path, target: Path, monkeypatch) -> None:
 HELD: list[int] = []
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c.case for c in CASES])
+@pytest.mark.parametrize("case", CASES + NEW_CASES, ids=[c.case for c in CASES + NEW_CASES])
 def test_bad_input_one_line_and_the_run_folder_intact(case, runs, tmp_path, capsys, monkeypatch):
     out = tmp_path / "runs"
     target = target_folder(case, out)
@@ -421,7 +510,7 @@ def test_readme_table_is_the_list_of_cases():
 
 
 def test_every_row_has_a_distinct_case():
-    assert len({c.case for c in CASES}) == len(CASES)
+    assert len({c.case for c in CASES + NEW_CASES}) == len(CASES + NEW_CASES)
     assert {c.code for c in CASES} == {1, 2}
 
 
@@ -475,20 +564,16 @@ def test_every_float_flag_of_every_algorithm_is_checked_for_finiteness():
                     resolve(args, t)
 
 
-def test_sac_lr_is_an_alias_of_learning_rate_and_old_checkpoints_still_compare():
+def test_sac_lr_is_an_alias_of_learning_rate():
     import argparse
 
     from algorithms import sac
     from runkeeper.cli import add_dataclass_args, from_namespace
-    from runkeeper.keeper import Keeper
     parser = argparse.ArgumentParser()
     add_dataclass_args(parser, sac.Args)
     for flag in ("--lr", "--learning-rate"):
         args = from_namespace(sac.Args, parser.parse_args(["--algo", "sac", "--env", "Pendulum-v1", flag, "1e-3"]))
         assert args.learning_rate == 1e-3
-    old = {k: v for k, v in Keeper._fingerprint(args).items() if k != "learning_rate"}
-    assert Keeper.differing_settings(args, {**old, "lr": 1e-3}) == []                 # written before the rename
-    assert Keeper.differing_settings(args, {**old, "lr": 3e-4}) == [("learning_rate", 3e-4, 1e-3)]
 
 
 def test_a_stale_lock_of_a_killed_process_is_taken_over(tmp_path, capsys):
