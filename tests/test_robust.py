@@ -46,9 +46,10 @@ def test_a_checkpoint_round_trips_and_any_changed_byte_is_refused(tmp_path):
         path.write_bytes(bytes(bad))
         with pytest.raises(CheckpointError):
             load_checkpoint(tmp_path)
-    path.write_bytes(good[:-10])                               # cut short
-    with pytest.raises(CheckpointError):
-        load_checkpoint(tmp_path)
+    for bad in (good[:-10], b"", bytes(len(good))):               # cut short, empty, all zeros
+        path.write_bytes(bad)
+        with pytest.raises(CheckpointError):
+            load_checkpoint(tmp_path)
     path.write_bytes(good)
     assert load_checkpoint(tmp_path)["step"] == 7
 
