@@ -132,8 +132,8 @@ class EarlyStopper:
 
 
 RUN_FILES = ("evals.csv", "train.csv", "summary.json", "audit.jsonl", "trace.jsonl", "explain.html", "checkpoint.pt")
-#: what --track and --capture-video leave, removed with RUN_FILES when a run starts over
-RUN_GLOBS = ("events.out.tfevents.*", "videos/eval-step*.mp4")
+#: what --track, --capture-video and --explain --html leave, removed with RUN_FILES when a run starts over
+RUN_GLOBS = ("events.out.tfevents.*", "videos/eval-step*.mp4", "explain-ep*.html")
 
 
 def cpu_kind() -> dict[str, str]:

@@ -126,8 +126,8 @@ def test_the_refusal_of_a_failed_run_mentions_a_checkpoint_only_when_there_is_on
 def test_starting_over_removes_what_the_last_run_left(tmp_path):
     """A run that starts over leaves nothing of the last one: its trace, page, event files, videos."""
     folder = tmp_path / "CartPole-v1" / "dqn" / "seed0"
-    left = ["trace.jsonl", "explain.html", "events.out.tfevents.1.host.0", "videos/eval-step0.mp4",
-            "summary.json", "evals.csv"]
+    left = ["trace.jsonl", "explain.html", "explain-ep2.html", "events.out.tfevents.1.host.0",
+            "videos/eval-step0.mp4", "summary.json", "evals.csv"]
     for name in left:
         (folder / name).parent.mkdir(parents=True, exist_ok=True)
         (folder / name).write_text("{}")
