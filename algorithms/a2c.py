@@ -5,7 +5,7 @@
             Alg. 2 l.4   sample a ~ pi'(.|s) = pi_theta(.|s) tilted by e^(beta_t HP)     (logits + beta_t HP)
             Alg. 2 l.5   s', r, terminated, truncated <- env.step(a)
             Alg. 2 l.6   r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s); the rollout keeps (s, a, r', s', terminated)
-        Alg. 2 l.7   returns G and advantages A' on r' (GAE, lambda_GAE = 0.95); a time limit is not
+        Alg. 2 l.7   returns G and advantages A' on r' (GAE, gae_lambda = 0.95); a time limit is not
                      terminal: bootstrap from V(real final observation)
         HP memory    feed the TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated_t) - V(s_t)
         Alg. 2 l.8   L_pi = -E[log pi_theta(a|s) A']     (unchanged loss: pi_theta's own log-probs)
@@ -22,7 +22,9 @@ at the last update; danda's A_hat is the memory's mean TD error of (s, a) (``--d
 policy's own soft advantage (``--danda soft``).  Sampling from pi' while the loss uses pi_theta
 makes the data slightly off-policy while beta_t > 0; the mean KL(pi' || pi_theta) is logged
 (``kl_biased_vs_base``) and vanishes as beta_t -> 0.  Continuous actions: a diagonal Gaussian; HP
-picks one of K candidates from pi_theta ∝ exp(beta_t HP) (hp_hr/sir.py).
+picks one of K candidates from pi_theta ∝ exp(beta_t HP) (hp_hr/sir.py).  The l.4 step is
+``hp_hr.step.sample_action``, the one PPO calls too; the rollout's storage and GAE are
+``runkeeper/rollout.py``'s, shared with PPO.
 
 Run-keeping (``runkeeper.Keeper``: run folder, evaluation, checkpoints at update ends and on
 SIGTERM/SIGINT, resumption, the non-finite guard, the audit trail of Sec. III-D) appears in the
@@ -38,14 +40,13 @@ import torch.nn as nn
 
 from hp_hr.hooks import PriorHook
 from hp_hr.potential import next_potential, shaped_reward, vector_phi
-from hp_hr.prior import kl_biased_vs_base
 from hp_hr.schedules import beta_schedule
-from hp_hr.sir import sir_select
-from hp_hr.subscores import soft_advantage
+from hp_hr.step import sample_action
 from runkeeper.cli import CommonArgs, UsageError, arg
-from runkeeper.envs import env_action, final_info_field, make_vector_env, obs_tensor, real_next_obs
+from runkeeper.envs import env_action, make_vector_env, obs_tensor
 from runkeeper.keeper import RUN_FAILURES, Keeper
 from runkeeper.networks import ActorCritic
+from runkeeper.rollout import Rollout, gae, td_errors
 from runkeeper.seeding import seed_everything
 
 
@@ -80,25 +81,6 @@ def validate(args: Args, task) -> None:
         raise UsageError(f"--danda: expected 'td' or 'soft', got {args.danda!r}")
 
 
-def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor,
-        truncated: torch.Tensor, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Alg. 2 l.7: GAE over a ``[T, N]`` rollout; returns (advantages A', returns G = A' + V).
-
-    ``next_values[t]`` is V of the real s_{t+1} (the final observation where an episode ended):
-    delta_t = r_t + gamma V(s_{t+1})(1 - terminated_t) - V(s_t) and A_t = delta_t + gamma lam (1 - done_t) A_{t+1}.
-    A time limit keeps its bootstrap; only the trace stops at the episode boundary.
-    """
-    not_term = 1.0 - terminated.float()
-    not_done = 1.0 - torch.logical_or(terminated.bool(), truncated.bool()).float()
-    deltas = rewards + gamma * next_values * not_term - values
-    advantages = torch.zeros_like(rewards)
-    last = torch.zeros_like(rewards[0])
-    for t in reversed(range(rewards.shape[0])):
-        last = deltas[t] + gamma * lam * not_done[t] * last
-        advantages[t] = last
-    return advantages, advantages + values
-
-
 def train(args: Args, task) -> dict:
     seed_everything(args.seed)
     device = torch.device(args.device)
@@ -113,13 +95,8 @@ def train(args: Args, task) -> dict:
     # the HP hook exists only when the prior is on: with beta0 = 0 nothing of it runs (docs/design.md §1)
     hook = PriorHook(args, obs_space, act_space, device=str(device)) if args.beta0 > 0 else None
 
-    # rollout storage [T, N, ...]
-    b_obs = torch.zeros((T, n) + obs_space.shape, dtype=torch.uint8 if obs_space.dtype == np.uint8 else torch.float32,
-                        device=device)
-    b_act = torch.zeros((T, n) + act_space.shape, dtype=torch.long if agent.discrete else torch.float32, device=device)
-    b_val, b_rew, b_nextv = (torch.zeros((T, n), device=device) for _ in range(3))
-    b_term, b_trunc = (torch.zeros((T, n), dtype=torch.bool, device=device) for _ in range(2))
-    memory_in = []                                   # what the HP memory needs besides delta, per step
+    # the rollout's storage [T, N, ...], and with the prior what the HP memory needs besides delta
+    rollout = Rollout(T, n, obs_space, act_space, device, memory=hook is not None)
 
     # not in Alg. 2: run folder, evaluation, checkpoints, the non-finite guard, the audit trail
     keeper = Keeper(args, task, envs, {"agent": agent, "optimizer": optimizer, "hook": hook}, METRICS, hook=hook,
@@ -141,8 +118,7 @@ def train(args: Args, task) -> dict:
 
         # Alg. 2 l.2: repeat until the budget is spent
         for update in range(first, num_updates + 1):
-            kl_sum, beta_t = 0.0, 0.0
-            memory_in.clear()
+            kl_sum, beta_t = 0.0, 0.0                # kl_sum: the rollout's sum of kl_biased_vs_base
 
             # ---- Alg. 2 l.3: collect a T-step rollout ------------------------------------------
             for t in range(T):
@@ -151,50 +127,26 @@ def train(args: Args, task) -> dict:
                 obs_t = obs_tensor(obs, device)
                 with torch.no_grad():
                     head, value = agent(obs_t)
-                    dist = agent.dist(head)
-                    # Alg. 2 l.4: sample a ∝ pi_theta tilted by e^(beta_t HP), i.e. from logits + beta_t HP
-                    if hook is None or (not agent.discrete and beta_t == 0.0):
-                        action = dist.sample()
-                    elif agent.discrete:
-                        # danda's A_hat: the memory's E[delta | s, a] (None), or pi's own soft advantage
-                        adv = soft_advantage(head).cpu().numpy() if args.danda == "soft" else None
-                        hp, h_hat = hook.scores(obs, adv, info, phi_s)
-                        biased = hook.prior.bias_logits(head, hp, beta_t)
-                        action = agent.dist(biased).sample()
-                        kl_sum += kl_biased_vs_base(head, biased)     # a tensor: read out once per rollout
-                        keeper.audit.decision(global_step, obs, action, head, h_hat, beta_t)   # Sec. III-D
-                    else:                            # continuous: K candidates from pi_theta, one picked ∝ exp(beta_t HP)
-                        cand = dist.sample((args.hp_candidates,)).transpose(0, 1)            # [B, K, D]
-                        adv = None if args.danda == "td" else \
-                            (dist.log_prob(cand.transpose(0, 1)).transpose(0, 1) + dist.entropy()[:, None]).cpu().numpy()
-                        hp, h_hat = hook.scores(obs, adv, info, phi_s, candidates=cand.cpu().numpy())
-                        action, pick, kl = sir_select(cand, hp, beta_t)
-                        kl_sum += kl
-                        keeper.audit.decision(global_step, obs, pick, None, h_hat, beta_t, branch="sir")
-                b_obs[t], b_act[t], b_val[t] = obs_t, action, value
+                    # Alg. 2 l.4: a ~ pi' ∝ pi_theta e^(beta_t HP) (logits + beta_t HP; continuous: the SIR
+                    # pick of K candidates); the update recomputes pi_theta's own log-probs; audited (Sec. III-D)
+                    action, _, kl_biased_vs_base = sample_action(agent, head, hook, beta_t, obs, info, phi_s,
+                                                                 keeper.audit, global_step, args, keep_logp=False)
+                kl_sum += kl_biased_vs_base                  # a tensor under the prior: read out once per rollout
 
                 # Alg. 2 l.5: step the envs
                 next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
-                done = np.logical_or(terminated, truncated)
                 keeper.check(global_step, observation=next_obs, reward=reward)   # not in Alg. 2: the guard
                 keeper.track(reward, terminated, truncated, global_step, info)
 
-                # Alg. 2 l.6: potential-based shaping r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s); store
+                # Alg. 2 l.6: potential-based shaping r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s)
                 phi_next = next_potential(info, terminated, truncated)
                 r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
                 keeper.audit.reward(global_step, reward, r_shaped, psi_s, info, terminated, truncated)  # Sec. III-D
-                b_rew[t] = torch.as_tensor(r_shaped, dtype=torch.float32, device=device)
-                b_term[t] = torch.as_tensor(terminated, device=device)
-                b_trunc[t] = torch.as_tensor(truncated, device=device)
-
-                # at a time limit the target bootstraps V(real final observation)
-                if truncated.any():
-                    final = real_next_obs(next_obs, info, done)[truncated]
-                    with torch.no_grad():
-                        b_nextv[t, torch.as_tensor(truncated, device=device)] = agent.value(obs_tensor(final, device))
-                if hook is not None:
-                    memory_in.append((obs, env_action(action, act_space), reward, phi_s, phi_next,
-                                      final_info_field(info, "violation", done)))
+                # keep (s, a, V(s), r', terminated, truncated); at a time limit the target bootstraps
+                # V(real final observation)
+                rollout.store(t, obs_t, action, None, value, r_shaped, terminated, truncated, next_obs, info, agent)
+                if hook is not None:                 # the HP memory's inputs besides delta
+                    rollout.remember(obs, action, reward, phi_s, phi_next, info, terminated, truncated)
 
                 obs, phi_s, psi_s = next_obs, vector_phi(info, n), info.get("psi")
                 keeper.maybe_evaluate(global_step, policy, beta_t)       # not in Alg. 2: evaluation
@@ -206,19 +158,19 @@ def train(args: Args, task) -> dict:
             # ---- Alg. 2 l.7: returns and advantages on r' (GAE), bootstrapping at time limits ----
             with torch.no_grad():
                 last_v = agent.value(obs_tensor(obs, device))
-            next_values = torch.where(b_trunc, b_nextv, torch.cat([b_val[1:], last_v[None]]))
-            advantages, returns = gae(b_rew, b_val, next_values, b_term, b_trunc, args.gamma, args.gae_lambda)
+            next_values = rollout.next_values(last_v)      # V(real s_{t+1}): V(final obs) at time limits
+            advantages, returns = gae(rollout.rew, rollout.val, next_values, rollout.term, rollout.trunc, args.gamma,
+                                      args.gae_lambda)
 
             # HP memory: the rollout's TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated) - V(s_t)
             if hook is not None:
-                delta = b_rew + args.gamma * next_values * (~b_term).float() - b_val
-                m_obs, m_act, m_rew, m_phi, m_phi_next, m_viol = (np.concatenate(col) for col in zip(*memory_in))
-                hook.observe(m_obs, m_act, delta.reshape(-1).cpu().numpy(), m_rew, m_phi, m_phi_next, m_viol)
+                delta = td_errors(rollout.rew, rollout.val, next_values, rollout.term, args.gamma)
+                hook.observe(*rollout.memory_batch(delta))
 
             # ---- Alg. 2 l.8-10: the unchanged A2C loss and one gradient step ---------------------
-            head, new_v = agent(b_obs.reshape((n * T,) + obs_space.shape))
+            head, new_v = agent(rollout.obs.reshape((n * T,) + obs_space.shape))
             dist = agent.dist(head)
-            logp = dist.log_prob(b_act.reshape((n * T,) + act_space.shape))
+            logp = dist.log_prob(rollout.act.reshape((n * T,) + act_space.shape))
             # Alg. 2 l.8: L_pi = -E[log pi_theta(a|s) A']
             pg_loss = -(logp * advantages.reshape(-1)).mean()
             # Alg. 2 l.9: L_V = E[(V(s) - G)^2]
@@ -234,7 +186,7 @@ def train(args: Args, task) -> dict:
 
             # not in Alg. 2: a train.csv row per ~2048 steps (the means of that window's updates),
             # the parameters' guard, a checkpoint when due
-            f_ret, f_val = returns.reshape(-1), b_val.reshape(-1)
+            f_ret, f_val = returns.reshape(-1), rollout.val.reshape(-1)
             var_ret = f_ret.var()
             window.append((pg_loss.item(), v_loss.item(), entropy.item(),
                            float(1 - (f_ret - f_val).var() / var_ret) if var_ret > 0 else float("nan"), float(kl_sum) / T))

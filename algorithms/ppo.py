@@ -10,7 +10,7 @@ This file is Alg. 2 with PPO's update in place of A2C's (Schulman et al. 2017):
                          store log pi_theta(a|s) (not log pi': the loss is unchanged) and V(s)
             Alg. 2 l.5   s', r, terminated, truncated <- env.step(a)
             Alg. 2 l.6   r' = r + lambda dPhi, dPhi = gamma Phi(s') - Phi(s); the rollout keeps (s, a, r', s', terminated)
-        Alg. 2 l.7   advantages A' and returns G on r' by GAE(gamma, lambda_GAE); at a time limit the
+        Alg. 2 l.7   advantages A' and returns G on r' by GAE(gamma, gae_lambda); at a time limit the
                      episode is *not* terminal: bootstrap from V(real final observation)
         HP memory    feed the TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated_t) - V(s_t)
         for epoch = 1 .. 4, for each minibatch of 64:
@@ -30,7 +30,9 @@ beta_t -> 0 (Lemma 2's annealing).  danda's A_hat is the memory's mean TD error 
 (``--danda td``) or the policy's own soft advantage (``--danda soft``).
 
 Continuous actions: a diagonal Gaussian with a state-independent log-std; HP picks one of K
-candidates from pi_theta with probabilities softmax(beta_t HP(s, a_k)) (hp_hr/sir.py).
+candidates from pi_theta with probabilities softmax(beta_t HP(s, a_k)) (hp_hr/sir.py).  The l.4 step
+is ``hp_hr.step.sample_action``, the one A2C calls too; the rollout's storage and GAE are
+``runkeeper/rollout.py``'s, shared with A2C (and GAE with RND-PPO).
 
 Run-keeping (``runkeeper.Keeper``: run folder, evaluation, checkpoints at update ends and on
 SIGTERM/SIGINT, resumption, the non-finite guard, the audit trail of Sec. III-D) appears in the
@@ -46,14 +48,13 @@ import torch.nn as nn
 
 from hp_hr.hooks import PriorHook
 from hp_hr.potential import next_potential, shaped_reward, vector_phi
-from hp_hr.prior import kl_biased_vs_base
 from hp_hr.schedules import beta_schedule
-from hp_hr.sir import sir_select
-from hp_hr.subscores import soft_advantage
+from hp_hr.step import sample_action
 from runkeeper.cli import CommonArgs, UsageError, arg
-from runkeeper.envs import env_action, final_info_field, make_vector_env, obs_tensor, real_next_obs
+from runkeeper.envs import env_action, make_vector_env, obs_tensor
 from runkeeper.keeper import RUN_FAILURES, Keeper
 from runkeeper.networks import ActorCritic
+from runkeeper.rollout import Rollout, gae, td_errors
 from runkeeper.seeding import seed_everything
 
 
@@ -101,34 +102,6 @@ def validate(args: Args, task) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# Alg. 2 l.7: returns and advantages, with the time-limit bootstrap
-# ---------------------------------------------------------------------------------------------
-
-def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor,
-        truncated: torch.Tensor, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Generalised advantage estimation over a ``[T, N]`` rollout; returns (advantages, returns).
-
-    ``next_values[t]`` is V of the *real* s_{t+1}: the next observation in the same episode, or the
-    final observation where the episode ended.  Then
-
-        delta_t = r_t + gamma * V(s_{t+1}) * (1 - terminated_t) - V(s_t)
-        A_t     = delta_t + gamma * lam * (1 - done_t) * A_{t+1},     done = terminated or truncated
-
-    A time limit (truncated) is not a terminal state: the bootstrap stays in delta_t, only the trace
-    stops at the episode boundary.  Returns G_t = A_t + V(s_t).
-    """
-    not_term = 1.0 - terminated.float()
-    not_done = 1.0 - torch.logical_or(terminated.bool(), truncated.bool()).float()
-    deltas = rewards + gamma * next_values * not_term - values
-    advantages = torch.zeros_like(rewards)
-    last = torch.zeros_like(rewards[0])
-    for t in reversed(range(rewards.shape[0])):
-        last = deltas[t] + gamma * lam * not_done[t] * last
-        advantages[t] = last
-    return advantages, advantages + values
-
-
-# ---------------------------------------------------------------------------------------------
 # Alg. 2 l.8-9 in PPO's form: unchanged by HP -- the log-probabilities are pi_theta's own
 # ---------------------------------------------------------------------------------------------
 
@@ -143,7 +116,7 @@ def policy_loss(new_logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tenso
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     log_ratio = new_logp - old_logp
     ratio = log_ratio.exp()
-    loss = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1.0 - clip, 1.0 + clip)).mean()
+    loss = -torch.min(ratio * adv, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * adv).mean()
     with torch.no_grad():
         approx_kl = ((ratio - 1.0) - log_ratio).mean()
         clip_frac = ((ratio - 1.0).abs() > clip).float().mean()
@@ -181,13 +154,8 @@ def train(args: Args, task) -> dict:
     # the HP hook exists only when the prior is on: with beta0 = 0 nothing of it runs (docs/design.md §1)
     hook = PriorHook(args, obs_space, act_space, device=str(device)) if args.beta0 > 0 else None
 
-    # rollout storage [T, N, ...]
-    b_obs = torch.zeros((T, n) + obs_space.shape, dtype=torch.uint8 if obs_space.dtype == np.uint8 else torch.float32,
-                        device=device)
-    b_act = torch.zeros((T, n) + act_space.shape, dtype=torch.long if agent.discrete else torch.float32, device=device)
-    b_logp, b_val, b_rew, b_nextv = (torch.zeros((T, n), device=device) for _ in range(4))
-    b_term, b_trunc = (torch.zeros((T, n), dtype=torch.bool, device=device) for _ in range(2))
-    memory_in = []                                   # what the HP memory needs besides delta, per step
+    # the rollout's storage [T, N, ...], and with the prior what the HP memory needs besides delta
+    rollout = Rollout(T, n, obs_space, act_space, device, memory=hook is not None)
 
     # not in Alg. 2: run folder, evaluation, checkpoints, the non-finite guard, the audit trail
     keeper = Keeper(args, task, envs, {"agent": agent, "optimizer": optimizer, "hook": hook}, METRICS, hook=hook,
@@ -212,8 +180,7 @@ def train(args: Args, task) -> dict:
             # not in Alg. 2: PPO's learning-rate annealing
             lr = args.learning_rate * (1.0 - (update - 1) / num_updates) if args.anneal_lr else args.learning_rate
             optimizer.param_groups[0]["lr"] = lr
-            kl_sum, beta_t = 0.0, 0.0
-            memory_in.clear()
+            kl_sum, beta_t = 0.0, 0.0                # kl_sum: the rollout's sum of kl_biased_vs_base
 
             # ---- collect a T-step rollout ------------------------------------------------------
             for t in range(T):
@@ -222,33 +189,14 @@ def train(args: Args, task) -> dict:
                 obs_t = obs_tensor(obs, device)
                 with torch.no_grad():
                     head, value = agent(obs_t)
-                    dist = agent.dist(head)
-                    # Alg. 2 l.4: sample a ∝ pi_theta tilted by e^(beta_t HP), i.e. from logits + beta_t HP
-                    if hook is None or (not agent.discrete and beta_t == 0.0):
-                        action = dist.sample()
-                    elif agent.discrete:
-                        # danda's A_hat: the memory's E[delta | s, a] (None), or pi's own soft advantage
-                        adv = soft_advantage(head).cpu().numpy() if args.danda == "soft" else None
-                        hp, h_hat = hook.scores(obs, adv, info, phi_s)
-                        biased = hook.prior.bias_logits(head, hp, beta_t)
-                        action = agent.dist(biased).sample()
-                        kl_sum += kl_biased_vs_base(head, biased)     # a tensor: read out once per rollout
-                        keeper.audit.decision(global_step, obs, action, head, h_hat, beta_t)   # Sec. III-D
-                    else:                            # continuous: K candidates from pi_theta, one picked ∝ exp(beta_t HP)
-                        cand = dist.sample((args.hp_candidates,)).transpose(0, 1)            # [B, K, D]
-                        adv = None if args.danda == "td" else \
-                            (dist.log_prob(cand.transpose(0, 1)).transpose(0, 1) + dist.entropy()[:, None]).cpu().numpy()
-                        hp, h_hat = hook.scores(obs, adv, info, phi_s, candidates=cand.cpu().numpy())
-                        action, pick, kl = sir_select(cand, hp, beta_t)
-                        kl_sum += kl
-                        keeper.audit.decision(global_step, obs, pick, None, h_hat, beta_t, branch="sir")
-                    # the loss is unchanged (Alg. 2 comment): keep log pi_theta(a|s), not log pi'(a|s)
-                    logp = dist.log_prob(action)
-                b_obs[t], b_act[t], b_logp[t], b_val[t] = obs_t, action, logp, value
+                    # Alg. 2 l.4: a ~ pi' ∝ pi_theta e^(beta_t HP) (logits + beta_t HP; continuous: the SIR
+                    # pick of K candidates), keeping log pi_theta(a|s): the loss is unchanged; audited (Sec. III-D)
+                    action, logp, kl_biased_vs_base = sample_action(agent, head, hook, beta_t, obs, info, phi_s,
+                                                                    keeper.audit, global_step, args)
+                kl_sum += kl_biased_vs_base                  # a tensor under the prior: read out once per rollout
 
                 # Alg. 2 l.5: step the envs
                 next_obs, reward, terminated, truncated, info = envs.step(env_action(action, act_space))
-                done = np.logical_or(terminated, truncated)
                 keeper.check(global_step, observation=next_obs, reward=reward)   # not in Alg. 2: the guard
                 keeper.track(reward, terminated, truncated, global_step, info)
 
@@ -256,18 +204,11 @@ def train(args: Args, task) -> dict:
                 phi_next = next_potential(info, terminated, truncated)
                 r_shaped = shaped_reward(reward, phi_s, phi_next, args.gamma, args.lam)
                 keeper.audit.reward(global_step, reward, r_shaped, psi_s, info, terminated, truncated)  # Sec. III-D
-                b_rew[t] = torch.as_tensor(r_shaped, dtype=torch.float32, device=device)
-                b_term[t] = torch.as_tensor(terminated, device=device)
-                b_trunc[t] = torch.as_tensor(truncated, device=device)
-
-                # at a time limit the target bootstraps V(real final observation)
-                if truncated.any():
-                    final = real_next_obs(next_obs, info, done)[truncated]
-                    with torch.no_grad():
-                        b_nextv[t, torch.as_tensor(truncated, device=device)] = agent.value(obs_tensor(final, device))
-                if hook is not None:
-                    memory_in.append((obs, env_action(action, act_space), reward, phi_s, phi_next,
-                                      final_info_field(info, "violation", done)))
+                # keep (s, a, log pi_theta(a|s), V(s), r', terminated, truncated); at a time limit the target
+                # bootstraps V(real final observation)
+                rollout.store(t, obs_t, action, logp, value, r_shaped, terminated, truncated, next_obs, info, agent)
+                if hook is not None:                 # the HP memory's inputs besides delta
+                    rollout.remember(obs, action, reward, phi_s, phi_next, info, terminated, truncated)
 
                 obs, phi_s, psi_s = next_obs, vector_phi(info, n), info.get("psi")
                 keeper.maybe_evaluate(global_step, policy, beta_t)       # not in Alg. 2: evaluation
@@ -279,19 +220,19 @@ def train(args: Args, task) -> dict:
             # ---- Alg. 2 l.7: returns and advantages on r' (GAE), bootstrapping at time limits ----
             with torch.no_grad():
                 last_v = agent.value(obs_tensor(obs, device))
-            next_values = torch.where(b_trunc, b_nextv, torch.cat([b_val[1:], last_v[None]]))
-            advantages, returns = gae(b_rew, b_val, next_values, b_term, b_trunc, args.gamma, args.gae_lambda)
+            next_values = rollout.next_values(last_v)      # V(real s_{t+1}): V(final obs) at time limits
+            advantages, returns = gae(rollout.rew, rollout.val, next_values, rollout.term, rollout.trunc, args.gamma,
+                                      args.gae_lambda)
 
             # HP memory: the rollout's TD errors delta_t = r'_t + gamma V(s_{t+1})(1 - terminated) - V(s_t)
             if hook is not None:
-                delta = b_rew + args.gamma * next_values * (~b_term).float() - b_val
-                m_obs, m_act, m_rew, m_phi, m_phi_next, m_viol = (np.concatenate(col) for col in zip(*memory_in))
-                hook.observe(m_obs, m_act, delta.reshape(-1).cpu().numpy(), m_rew, m_phi, m_phi_next, m_viol)
+                delta = td_errors(rollout.rew, rollout.val, next_values, rollout.term, args.gamma)
+                hook.observe(*rollout.memory_batch(delta))
 
             # ---- the PPO update (Alg. 2 l.8-10), unchanged by HP ---------------------------------
-            f_obs = b_obs.reshape((batch,) + obs_space.shape)
-            f_act = b_act.reshape((batch,) + act_space.shape)
-            f_logp, f_adv, f_ret, f_val = (x.reshape(-1) for x in (b_logp, advantages, returns, b_val))
+            f_obs = rollout.obs.reshape((batch,) + obs_space.shape)
+            f_act = rollout.act.reshape((batch,) + act_space.shape)
+            f_logp, f_adv, f_ret, f_val = (x.reshape(-1) for x in (rollout.logp, advantages, returns, rollout.val))
             stats = {"policy_loss": [], "value_loss": [], "entropy": [], "approx_kl": [], "clip_frac": []}
             for _ in range(args.update_epochs):
                 perm = torch.randperm(batch, device=device)

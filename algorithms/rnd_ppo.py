@@ -18,8 +18,9 @@ The exploration baseline of Sec. IV-B/IV-D.  It has no HP and no HR (beta0 = lam
 Readings (README, "Deviations and readings": RND-PPO): one network with two value heads (as Burda
 et al.); the extrinsic discount is the paper's 0.99 and so is the intrinsic one; the predictor trains
 on every sample of each minibatch; observation statistics start from the first rollout (no random
-warm-up rollout).  The PPO pieces (GAE, the clipped losses, the hyperparameters of Sec. IV-D) are
-those of ``algorithms/ppo.py``, repeated here so that this file reads on its own.
+warm-up rollout).  GAE is ``runkeeper/rollout.py``'s, the one A2C and PPO use; PPO's clipped losses
+and the hyperparameters of Sec. IV-D are those of ``algorithms/ppo.py``, repeated here so that this
+file reads on its own.
 
 Run-keeping (``runkeeper.Keeper``) appears in the loop as one-line calls marked "not in RND-PPO".
 """
@@ -37,6 +38,7 @@ from runkeeper.cli import CommonArgs, UsageError, arg
 from runkeeper.envs import env_action, make_vector_env, obs_tensor, real_next_obs
 from runkeeper.keeper import RUN_FAILURES, Keeper
 from runkeeper.networks import ActorCritic, layer_init
+from runkeeper.rollout import gae
 from runkeeper.seeding import seed_everything
 
 
@@ -115,22 +117,8 @@ class RND(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------
-# PPO's pieces (as in algorithms/ppo.py)
+# PPO's losses (as in algorithms/ppo.py)
 # ---------------------------------------------------------------------------------------------
-
-def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: float):
-    """GAE over a ``[T, N]`` rollout -> (advantages, returns); ``next_values[t]`` is V of the real
-    s_{t+1}; a terminated step drops the bootstrap, a done step (terminated or truncated) stops the trace."""
-    not_term = 1.0 - terminated.float()
-    not_done = 1.0 - torch.logical_or(terminated.bool(), truncated.bool()).float()
-    deltas = rewards + gamma * next_values * not_term - values
-    advantages = torch.zeros_like(rewards)
-    last = torch.zeros_like(rewards[0])
-    for t in reversed(range(rewards.shape[0])):
-        last = deltas[t] + gamma * lam * not_done[t] * last
-        advantages[t] = last
-    return advantages, advantages + values
-
 
 def policy_loss(new_logp, old_logp, adv, clip: float, norm_adv: bool = True):
     """The clipped surrogate; also the approximate KL(old || new) and the clipped fraction."""
@@ -138,7 +126,7 @@ def policy_loss(new_logp, old_logp, adv, clip: float, norm_adv: bool = True):
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     log_ratio = new_logp - old_logp
     ratio = log_ratio.exp()
-    loss = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1.0 - clip, 1.0 + clip)).mean()
+    loss = -torch.min(ratio * adv, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * adv).mean()
     with torch.no_grad():
         approx_kl = ((ratio - 1.0) - log_ratio).mean()
         clip_frac = ((ratio - 1.0).abs() > clip).float().mean()

@@ -42,7 +42,7 @@ SMOKE = {"dqn-CartPole": 300, "a2c-CartPole": 400}
 # (label, module path, attribute path, depth): depth 1 runs inside a depth-0 row, 2 inside a 1
 WRAPPED = (
     ("select_actions", "algorithms.dqn", "select_actions", 0),
-    ("kl_biased_vs_base", "algorithms.a2c", "kl_biased_vs_base", 0),
+    ("kl_biased_vs_base", "hp_hr.step", "kl_biased_vs_base", 0),
     ("shaped_reward (dqn)", "algorithms.dqn", "shaped_reward", 0),
     ("shaped_reward (a2c)", "algorithms.a2c", "shaped_reward", 0),
     ("ReplayBuffer.add", "runkeeper.replay", "ReplayBuffer.add", 0),

@@ -1,5 +1,5 @@
-"""GAE with the time-limit bootstrap, by hand and on a real vector env.  Each of ppo.py, a2c.py and
-rnd_ppo.py holds its own copy (each file reads on its own); these tests hold all three to one answer."""
+"""GAE with the time-limit bootstrap, by hand and on a real vector env: ``runkeeper.rollout.gae``,
+the one copy A2C, PPO and RND-PPO call, and the real rollouts of A2C and PPO that feed it."""
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -8,6 +8,7 @@ import torch
 from algorithms import a2c, ppo, rnd_ppo
 from runkeeper.cli import resolve
 from runkeeper.envs import real_next_obs
+from runkeeper.rollout import gae, td_errors
 from predicates.task import DISCRETE_ALGOS, Task
 
 
@@ -15,24 +16,29 @@ def t(x):
     return torch.tensor(x, dtype=torch.float32)[:, None]        # [T] -> [T, N=1]
 
 
-@pytest.mark.parametrize("module", [ppo, a2c, rnd_ppo], ids=["ppo", "a2c", "rnd_ppo"])
-def test_gae_matches_hand_computation(module):
+def test_every_actor_critic_calls_the_one_gae():
+    assert ppo.gae is gae and a2c.gae is gae and rnd_ppo.gae is gae
+
+
+def test_gae_matches_hand_computation():
     # T = 4, gamma 0.9, lambda 0.8 (gamma * lambda = 0.72); a time limit at t = 1, a termination at t = 3
     rewards, values = t([1, 0, 2, 1]), t([0.5, 0.4, 0.3, 0.2])
     next_values = t([0.4, 7.0, 0.2, 0.6])       # 7.0: V of the real final observation at the time limit
     terminated, truncated = t([0, 0, 0, 1]).bool(), t([0, 1, 0, 0]).bool()
-    adv, ret = module.gae(rewards, values, next_values, terminated, truncated, 0.9, 0.8)
+    adv, ret = gae(rewards, values, next_values, terminated, truncated, 0.9, 0.8)
     # deltas: 1+.9*.4-.5 = .86;  0+.9*7-.4 = 5.9;  2+.9*.2-.3 = 1.88;  1+0-.2 = .8 (terminal: no bootstrap)
     # A3 = .8; A2 = 1.88 + .72*.8 = 2.456; A1 = 5.9 (trace cut at the time limit); A0 = .86 + .72*5.9 = 5.108
     assert adv[:, 0].tolist() == pytest.approx([5.108, 5.9, 2.456, 0.8], abs=1e-6)
     assert ret[:, 0].tolist() == pytest.approx([5.608, 6.3, 2.756, 1.0], abs=1e-6)
+    # the HP memory's TD errors are the same deltas
+    delta = td_errors(rewards, values, next_values, terminated, 0.9)
+    assert delta[:, 0].tolist() == pytest.approx([0.86, 5.9, 1.88, 0.8], abs=1e-6)
 
 
-@pytest.mark.parametrize("module", [ppo, a2c, rnd_ppo], ids=["ppo", "a2c", "rnd_ppo"])
-def test_gae_lambda_one_is_the_discounted_return(module):
+def test_gae_lambda_one_is_the_discounted_return():
     rewards = t([1.0, 2.0, 3.0])
     zeros = torch.zeros(3, 1, dtype=torch.bool)
-    adv, ret = module.gae(rewards, torch.zeros(3, 1), torch.zeros(3, 1), zeros, zeros, 0.5, 1.0)
+    adv, ret = gae(rewards, torch.zeros(3, 1), torch.zeros(3, 1), zeros, zeros, 0.5, 1.0)
     assert ret[:, 0].tolist() == pytest.approx([1 + 0.5 * 2 + 0.25 * 3, 2 + 0.5 * 3, 3.0])
 
 
@@ -69,7 +75,7 @@ def fixed_point_value(truncation_is_terminal: bool, gamma=0.9, limit=5, iters=40
     v = 0.0
     for _ in range(iters):
         values = torch.full(rew.shape, v)
-        _, returns = ppo.gae(rew.float(), values, values.clone(), term, trunc, gamma, 0.95)
+        _, returns = gae(rew.float(), values, values.clone(), term, trunc, gamma, 0.95)
         v = float(returns.mean())
     return v
 
@@ -91,9 +97,9 @@ def test_ppo_bootstraps_from_the_real_final_observation(monkeypatch, tmp_path):
     seen = []
     real_gae = ppo.gae
 
-    def spy(rewards, values, next_values, terminated, truncated, gamma, lam):
+    def spy(rewards, values, next_values, terminated, truncated, gamma, gae_lambda):
         seen.append((values.clone(), next_values.clone(), terminated.clone(), truncated.clone()))
-        return real_gae(rewards, values, next_values, terminated, truncated, gamma, lam)
+        return real_gae(rewards, values, next_values, terminated, truncated, gamma, gae_lambda)
 
     monkeypatch.setattr(ppo, "gae", spy)
     args = resolve(ppo.Args(algo="ppo", env="PaysOne", total_steps=64, num_envs=2, steps_per_update=32,
@@ -117,9 +123,9 @@ def test_a2c_bootstraps_from_the_real_final_observation(monkeypatch, tmp_path):
     seen = []
     real_gae = a2c.gae
 
-    def spy(rewards, values, next_values, terminated, truncated, gamma, lam):
+    def spy(rewards, values, next_values, terminated, truncated, gamma, gae_lambda):
         seen.append((values.clone(), next_values.clone(), terminated.clone(), truncated.clone()))
-        return real_gae(rewards, values, next_values, terminated, truncated, gamma, lam)
+        return real_gae(rewards, values, next_values, terminated, truncated, gamma, gae_lambda)
 
     monkeypatch.setattr(a2c, "gae", spy)
     args = resolve(a2c.Args(algo="a2c", env="PaysOne", total_steps=40, num_envs=2, num_steps=5,
