@@ -17,7 +17,7 @@ the Input line as l.1 and comment lines unnumbered, as everywhere in this projec
     l.9       the replay D receives (s, a, r', s', done); then s <- s'
               # TD update
     l.10      sample B from D;  y <- r' + gamma (1 - done) max_a' Qbar(s', a')
-    l.11      theta <- theta - alpha grad (Q(s,a) - y)^2
+    l.11      theta <- theta - lr grad (Q(s,a) - y)^2                       # lr: the learning rate
     l.12      periodically: Qbar <- Q
 
 ``dqn`` is this file with beta0 = 0 and lambda = 0: its exploratory branch (l.5) is then a
@@ -120,17 +120,16 @@ class QNetwork(nn.Module):
 # Alg. 1 l.5-6 (selection) and l.10 (target) as functions, so that tests can check them directly
 # =============================================================================================
 
-def exploration_logits(q: np.ndarray, hp: np.ndarray | None, beta: float, tau: float) -> np.ndarray:
-    """Logits of Alg. 1 l.5's exploratory draw, Q/tau + beta_t HP, as a float64 numpy array ``[B, A]``
-    (float64, so that the audit of Sec. III-D holds to 1e-6 even where Q/tau is large; numpy, because
-    on one state's handful of numbers a numpy call is several times cheaper than a torch op)."""
-    logits = np.asarray(q, dtype=np.float64)
-    if tau != 1.0:
-        logits = logits / tau
+def exploration_logits(q: np.ndarray, hp: np.ndarray | None, beta: float, temperature: float) -> np.ndarray:
+    """Logits of Alg. 1 l.5's exploratory draw, Q/tau + beta_t HP (tau: the Boltzmann temperature), as a
+    float64 numpy array ``[B, A]`` (float64, so that the audit of Sec. III-D holds to 1e-6 even where
+    Q/tau is large; numpy, because on one state's handful of numbers a numpy call is several times
+    cheaper than a torch op)."""
+    logits = np.asarray(q, dtype=np.float64) / temperature
     return logits if hp is None or beta == 0.0 else logits + beta * np.asarray(hp, dtype=np.float64)
 
 
-def select_actions(q: np.ndarray, hp: np.ndarray | None, beta: float, eps: float, tau: float,
+def select_actions(q: np.ndarray, hp: np.ndarray | None, beta: float, eps: float, temperature: float,
                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Alg. 1 l.5-6 for a batch of states (``q``, ``hp``: ``[B, A]`` arrays on the CPU): with prob. eps
     a ~ softmax(Q/tau + beta HP), else argmax(Q + beta HP).  Returns (actions ``[B]``, explored ``[B]``:
@@ -140,12 +139,12 @@ def select_actions(q: np.ndarray, hp: np.ndarray | None, beta: float, eps: float
     u = rng.random(len(q))
     # l.6: argmax_a [Q(s,a) + beta HP(s,a)]
     actions = exploration_logits(q, hp, beta, 1.0).argmax(axis=1)
-    if explore.any():
-        # l.5: inverse-CDF draw from softmax(Q/tau + beta HP), vectorised over states (skipped when
-        # no state explores: late in training, with epsilon at 0.05, that is most steps)
-        z = exploration_logits(q, hp, beta, tau)
-        cdf = np.add.accumulate(np.exp(z - np.maximum.reduce(z, axis=1, keepdims=True)), axis=1)   # unnormalised
-        sampled = np.minimum(np.add.reduce(cdf < u[:, None] * cdf[:, -1:], axis=1), z.shape[1] - 1)
+    if explore.any():                   # (skipped when no state explores: most steps late in training)
+        # l.5: a ~ softmax(z), z = Q/tau + beta HP: the first a whose cumulative weight exp(z) exceeds
+        # u times the total (weights shifted by max z, which cancels in the softmax)
+        z = exploration_logits(q, hp, beta, temperature)
+        cdf = np.exp(z - z.max(axis=1, keepdims=True)).cumsum(axis=1)
+        sampled = (cdf < u[:, None] * cdf[:, -1:]).sum(axis=1)
         actions = np.where(explore, sampled, actions)
     return actions, explore
 
@@ -236,7 +235,7 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
             # beta_t of the decision that takes the run to agent step global_step + N (0 at the budget's end)
             beta_t = beta_schedule(args.beta0, global_step + N, args.total_steps, args.beta_anneal)
             eps = epsilon_schedule(global_step, args.start_e, args.end_e, args.epsilon_steps)
-            tau = tau_schedule(global_step, args.total_steps, args.tau_start, args.tau_end)
+            temperature = tau_schedule(global_step, args.total_steps, args.tau_start, args.tau_end)   # Boltzmann tau
             with torch.no_grad():
                 q = q_net(to_t(obs)).cpu().numpy()               # Q_theta(s, .)  [N, A]
             hp = h_hat = None
@@ -244,10 +243,10 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
                 # HP(s, .) from the sub-scores of Sec. III-A; danda's A_hat = Q - mean_a Q (centre=True)
                 hp, h_hat = hook.scores(obs, q, info, phi_s, numpy=True, centre=True)
             # Alg. 1 l.5-6: heuristic-biased selection (exploratory Boltzmann branch / greedy branch)
-            actions, explored = select_actions(q, hp, beta_t, eps, tau, rng)
+            actions, explored = select_actions(q, hp, beta_t, eps, temperature, rng)
             if keeper.audit.decision_due(global_step):           # not in Alg. 1: audit the branch that chose
                 if explored[0]:                                  # l.5: pi = softmax(Q/tau) against pi'
-                    keeper.audit.decision(global_step, obs, actions, exploration_logits(q, None, 0.0, tau), h_hat,
+                    keeper.audit.decision(global_step, obs, actions, exploration_logits(q, None, 0.0, temperature), h_hat,
                                           beta_t, branch="explore")
                 else:                                            # l.6: the margin over the runner-up
                     keeper.audit.greedy(global_step, obs, actions, q, h_hat, beta_t)
@@ -274,7 +273,8 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
             obs, phi_s = next_obs, vector_phi(info, N)           # next episode's first obs where done
 
             # Alg. 1 l.10-11: TD update (not in Alg. 1: warm-start, one update every train_freq steps)
-            n_updates = global_step // args.train_freq - (global_step - N) // args.train_freq
+            steps = range(global_step - N + 1, global_step + 1)   # the agent steps this vector step took
+            n_updates = sum(s % args.train_freq == 0 for s in steps)
             if global_step >= args.learning_starts and len(rb) > N:
                 for _ in range(n_updates):
                     b = rb.sample(args.batch_size, rng_replay)
@@ -300,7 +300,7 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
                                      absorbing=b.terminated)
 
             # Alg. 1 l.12: periodically Qbar <- Q_theta (every target_update agent steps)
-            if global_step // args.target_update > (global_step - N) // args.target_update:
+            if any(s % args.target_update == 0 for s in steps):
                 target.load_state_dict(q_net.state_dict())
 
             # not in Alg. 1: training metrics, with the audit identity of Sec. III-D at this acting step
@@ -308,13 +308,13 @@ def train(args: Args, task, inspect: dict | None = None) -> dict:
                 next_log += args.log_every
                 kl = audit_err = 0.0
                 if use_hp and beta_t > 0:
-                    base = torch.from_numpy(exploration_logits(q, None, 0.0, tau))      # pi = softmax(Q/tau)
-                    biased = torch.from_numpy(exploration_logits(q, hp, beta_t, tau))   # pi' as sampled
+                    base = torch.from_numpy(exploration_logits(q, None, 0.0, temperature))      # pi = softmax(Q/tau)
+                    biased = torch.from_numpy(exploration_logits(q, hp, beta_t, temperature))   # pi' as sampled
                     kl = float(kl_biased_vs_base(base, biased))
                     dec = hook.prior.decompose(base, torch.from_numpy(h_hat), beta_t)
                     log_odds = torch.log_softmax(biased, -1) - torch.log_softmax(base, -1)
                     audit_err = float((dec.contrib.sum(-1) - dec.log_z[:, None] - log_odds).abs().max())
-                keeper.log(global_step, td_loss=loss_v, q_mean=q_mean, epsilon=eps, tau=tau, beta=beta_t,
+                keeper.log(global_step, td_loss=loss_v, q_mean=q_mean, epsilon=eps, tau=temperature, beta=beta_t,
                            kl_prior=kl, audit_err=audit_err)
         summary = keeper.finish(global_step, greedy_policy, beta_schedule(args.beta0, global_step, args.total_steps,
                                                                           args.beta_anneal),

@@ -56,22 +56,22 @@ def test_biased_selection_matches_softmax_q_over_tau_plus_beta_hp():
     beta, tau, n = 0.6, 0.5, 40_000
     rng = np.random.default_rng(3)
     # exploratory branch only (eps = 1): frequencies against the exact softmax, chi-square
-    a, _ = dqn.select_actions(q.expand(n, 4), hp.expand(n, 4), beta, eps=1.0, tau=tau, rng=rng)
+    a, _ = dqn.select_actions(q.expand(n, 4), hp.expand(n, 4), beta, eps=1.0, temperature=tau, rng=rng)
     p = torch.softmax(q.double() / tau + beta * hp.double(), -1)[0].numpy()
     p = p / p.sum()
     counts = np.bincount(a, minlength=4)
     assert stats.chisquare(counts, p * n).pvalue > 1e-3
     # greedy branch (eps = 0): argmax(Q + beta HP), which differs here from argmax Q
-    g, _ = dqn.select_actions(q, hp, beta, eps=0.0, tau=tau, rng=rng)
+    g, _ = dqn.select_actions(q, hp, beta, eps=0.0, temperature=tau, rng=rng)
     assert g[0] == int(torch.argmax(q + beta * hp)) == 3 and int(torch.argmax(q)) == 0
     # the mixture: eps * softmax + (1 - eps) * one-hot(greedy)
     eps = 0.3
-    a, _ = dqn.select_actions(q.expand(n, 4), hp.expand(n, 4), beta, eps=eps, tau=tau, rng=rng)
+    a, _ = dqn.select_actions(q.expand(n, 4), hp.expand(n, 4), beta, eps=eps, temperature=tau, rng=rng)
     mix = eps * p + (1 - eps) * np.eye(4)[3]
     mix = mix / mix.sum()
     assert stats.chisquare(np.bincount(a, minlength=4), mix * n).pvalue > 1e-3
     # without HP the exploratory branch is Boltzmann on Q/tau (plain dqn)
-    a, _ = dqn.select_actions(q.expand(n, 4), None, 0.0, eps=1.0, tau=tau, rng=rng)
+    a, _ = dqn.select_actions(q.expand(n, 4), None, 0.0, eps=1.0, temperature=tau, rng=rng)
     p0 = torch.softmax(q.double() / tau, -1)[0].numpy()
     p0 = p0 / p0.sum()
     assert stats.chisquare(np.bincount(a, minlength=4), p0 * n).pvalue > 1e-3
@@ -189,9 +189,11 @@ def test_the_replay_holds_the_shaped_reward(tmp_path):
     np.testing.assert_array_equal(rb.truncated[:60, 0], (k == CORRIDOR_LENGTH) & ~term)
 
 
-def test_warm_start_train_freq_and_target_copies_happen_on_schedule(tmp_path, monkeypatch):
+@pytest.mark.parametrize("num_envs", [1, 3])
+def test_warm_start_train_freq_and_target_copies_happen_on_schedule(tmp_path, monkeypatch, num_envs):
     """Not in Alg. 1 but in Sec. IV-D: no update before --learning-starts, then one every --train-freq
-    agent steps (l.10-11); Qbar <- Q every --target-update agent steps (l.12)."""
+    agent steps (l.10-11); Qbar <- Q every --target-update agent steps (l.12).  With N envs a vector
+    step takes agent steps t-N+1..t and runs the updates and the copy of each of them at t."""
     updates, copies = [], []
     real_loss, real_load = dqn.F.smooth_l1_loss, dqn.QNetwork.load_state_dict
 
@@ -206,10 +208,11 @@ def test_warm_start_train_freq_and_target_copies_happen_on_schedule(tmp_path, mo
     monkeypatch.setattr(dqn.F, "smooth_l1_loss", loss_spy)
     monkeypatch.setattr(dqn.QNetwork, "load_state_dict", load_spy)
     args, task = corridor_args(dqn, "h-dqn", tmp_path, total_steps=300, learning_starts=50, train_freq=4,
-                               target_update=70, batch_size=8)
+                               target_update=70, batch_size=8, num_envs=num_envs)
     dqn.train(args, task)
-    assert updates == [s for s in range(1, 301) if s >= 50 and s % 4 == 0]
-    assert copies == [0] + [s for s in range(1, 301) if s % 70 == 0]   # 0: the initial copy
+    n = num_envs
+    assert updates == [t for t in range(n, 301, n) if t >= 50 for s in range(t - n + 1, t + 1) if s % 4 == 0]
+    assert copies == [0] + [t for t in range(n, 301, n) if any(s % 70 == 0 for s in range(t - n + 1, t + 1))]
 
 
 def test_logged_beta_follows_the_schedule_to_zero(tmp_path):
