@@ -7,7 +7,7 @@ shaped reward r' -- and Sec. IV-D gives the hyperparameters.  docs/design.md §3
 follows the pseudocode below; each numbered line is marked in the code ("# l.7: ...").
 
     Input: actor pi_theta (tanh-squashed Gaussian), critics Q1, Q2, target critics Q1', Q2',
-           temperature alpha, replay D, the prior HP and potential Phi, their strengths beta_t and lambda, gamma
+           temperature ent_coef, replay D, the prior HP and potential Phi, their strengths beta_t and lambda, gamma
      1  for t = 1 .. budget:
      2      if t <= warm-start:  a ~ Uniform(action box)                       (not in the paper)
      3      elif beta_t == 0:    a ~ pi_theta(.|s)                              (plain SAC)
@@ -18,35 +18,24 @@ follows the pseudocode below; each numbered line is marked in the code ("# l.7: 
      8      r' = r + lambda * dPhi,  dPhi = gamma * Phi(s') - Phi(s)            # Alg. 1 l.8 / Alg. 2 l.6
      9      store (s, a, r', s'_real, terminated) in D                s'_real: final obs at time limits
     10      sample B from D;  a' ~ pi_theta(.|s')
-    11      y = r' + gamma * (1 - terminated) * (min_i Q_i'(s', a') - alpha * log pi_theta(a'|s'))
+    11      y = r' + gamma * (1 - terminated) * (min_i Q_i'(s', a') - ent_coef * log pi_theta(a'|s'))
     12      critics:     minimise sum_i (Q_i(s, a) - y)^2
-    13      actor:       minimise alpha * log pi_theta(a~|s) - min_i Q_i(s, a~),  a~ ~ pi_theta(.|s)
-    14      temperature: minimise -log(alpha) * (log pi_theta(a~|s) + target_entropy)
-    15      Q_i' <- tau * Q_i + (1 - tau) * Q_i'
+    13      actor:       minimise ent_coef * log pi_theta(a~|s) - min_i Q_i(s, a~),  a~ ~ pi_theta(.|s)
+    14      temperature: minimise -log(ent_coef) * (log pi_theta(a~|s) + target_entropy)
+    15      Q_i' <- tau * Q_i + (1 - tau) * Q_i'                                 tau: the Polyak factor
     16      (H-SAC) feed the hashed memory with the batch's TD errors (docs/design.md §3, source 2)
 
 As in Alg. 2, HP changes only which action is executed: losses and targets (l.10-14) are SAC's own.
-SIR draws exactly from pi' ∝ pi_theta * exp(beta_t * HP) only as K -> infinity; with K candidates
-the bias is O(1/K).  Our default K = 16: the weights exp(beta_t * HP) lie within a factor
-exp(2 * 0.6) ≈ 3.3 of each other (HP ∈ [-1, 1], beta_0 = 0.6), so the effective sample size stays
-above ~K/1.4 and 16 candidates already resolve the tilt well; each candidate costs one row of a
-batched critic forward and one hashed-memory lookup, so K = 16 adds little per step.
+SIR draws exactly from pi' ∝ pi_theta * exp(beta_t * HP) only as K -> infinity (the bias is O(1/K)).
+With K = 16, HP ∈ [-1, 1] and beta_0 = 0.6 the weights exp(beta_t * HP) lie within a factor
+exp(1.2) ≈ 3.3 of each other, so the effective sample size stays above ~K/1.4; each candidate costs
+one row of a batched critic forward and one memory lookup.
 
-With beta_t == 0 (plain SAC, ``h-sac --beta0 0``, or the end of the annealing) l.3 draws one
-action exactly as SAC does and the hook is never called: ``h-sac --beta0 0 --lam 0`` reproduces
-``sac`` bit for bit with the same seed.
+With beta_t == 0 (plain SAC, ``h-sac --beta0 0``, or the end of the annealing) l.3 draws one action
+as SAC does and the hook is never called: ``h-sac --beta0 0 --lam 0`` is ``sac`` bit for bit.
 
 Run-keeping (``runkeeper.Keeper``; docs/sac.md, "Reliability and the audit trail") appears in the
-loop as one-line calls marked "not in the pseudocode": a checkpoint every ``--checkpoint-every``
-agent steps and on SIGTERM/SIGINT taken at the top of the loop, exact resumption where the envs can
-be saved (classic control; Box2D envs restart their episodes), the non-finite guard on every
-update's losses and gradient norms (before the optimiser step, so a NaN never reaches the weights)
-and on the parameters at every evaluation, and the audit trail of Sec. III-D: the SIR picks of
-sub-env 0 (the base policy over the K candidates is uniform, since pi_theta drew each of them) and
-the shaped rewards with their per-predicate increments.
-
-Run:  python run.py --algo h-sac --env BipedalWalker-v3
-      python run.py --algo sac --env Pendulum-v1 --total-steps 10000 --learning-starts 1000
+loop as one-line calls marked "not in the pseudocode".  Run: ``python run.py --algo h-sac --env BipedalWalker-v3``.
 """
 from __future__ import annotations
 
@@ -76,22 +65,21 @@ from runkeeper.seeding import seed_everything
 
 @dataclass
 class Args(CommonArgs):
-    learning_rate: float = arg(3e-4, "Adam learning rate of actor, critics and temperature (Sec. IV-D); "
-                               "also --lr", aliases=("--lr",))
+    learning_rate: float = arg(3e-4, "Adam learning rate of actor, critics, temperature (Sec. IV-D)", aliases=("--lr",))
     buffer_size: int = arg(1_000_000, "replay capacity in transitions (Sec. IV-D)")
     batch_size: int = arg(256, "minibatch size (Sec. IV-D)")
     gamma: float = arg(0.99, "discount factor (Sec. IV-D)")
     tau: float = arg(0.005, "Polyak factor of the target critics (Sec. IV-D)")
     learning_starts: int = arg(5_000, "warm-start: uniform random actions and no updates for this many agent steps (not in Sec. IV-D for SAC; DQN's 5e3)")
     updates_per_step: int = arg(1, "gradient updates per vector-env step")
-    autotune: bool = arg(True, "tune the temperature alpha towards entropy -action_dim (Sec. IV-D)")
-    alpha_init: float = arg(1.0, "initial temperature alpha (the fixed value with --no-autotune)")
+    autotune: bool = arg(True, "tune the temperature towards entropy -action_dim (Sec. IV-D)")
+    alpha_init: float = arg(1.0, "initial temperature (the fixed value with --no-autotune)")
     num_candidates: int = arg(16, "H-SAC: K candidate actions per state for the SIR draw from pi' (docs/design.md §3)")
     num_envs: int = arg(1, "parallel training envs (one vector env)")
     log_every: int = arg(1_000, "write the losses to train.csv every N agent steps")
 
 
-METRICS = ("qf_loss", "actor_loss", "alpha", "entropy", "q_mean", "beta_t", "sir_kl")
+METRICS = ("qf_loss", "actor_loss", "alpha", "entropy", "q_mean", "beta_t", "sir_kl")   # alpha: the temperature
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
@@ -163,8 +151,9 @@ class Actor(nn.Module):
 class TwinQ(nn.Module):
     """The twin critics Q1(s, a), Q2(s, a): two independent MLPs [256, 256] ReLU on (s, a).
 
-    Their weights are stacked ([2, in, out]) and both nets run in one batched matmul (``baddbmm``):
-    the same two networks as two ``nn.Sequential``, at half the number of small CPU kernels.
+    Plainly, q_i = nn.Sequential(Linear, ReLU, Linear, ReLU, Linear)(cat(s, a)) for i = 1, 2; here their
+    weights are stacked ([2, in, out]) and both run in one batched matmul (``baddbmm``), because two
+    separate matmuls round differently in the last bit (the golden runs change).
     ``forward`` accepts actions [B, D] or K candidates per state [B, K, D] and returns [2, B(, K)].
     """
 
@@ -195,15 +184,12 @@ class TwinQ(nn.Module):
 # The pieces of the update and of the SIR draw (tested on their own in tests/test_sac.py)
 # =============================================================================================
 
-def soft_td_target(reward: torch.Tensor, terminated: torch.Tensor, next_q1: torch.Tensor,
-                   next_q2: torch.Tensor, next_log_prob: torch.Tensor, alpha: float | torch.Tensor,
-                   gamma: float) -> torch.Tensor:
-    """l.11: y = r' + gamma * (1 - terminated) * (min(Q1', Q2')(s', a') - alpha * log pi(a'|s')).
-
-    Only *termination* cuts the bootstrap; a transition truncated by a time limit is an ordinary
-    one whose s' is the real final observation (the replay stores it), so it bootstraps.
-    """
-    soft_v = torch.min(next_q1, next_q2) - alpha * next_log_prob
+def soft_td_target(reward: torch.Tensor, terminated: torch.Tensor, next_q1: torch.Tensor, next_q2: torch.Tensor,
+                   next_log_prob: torch.Tensor, ent_coef: float, gamma: float) -> torch.Tensor:
+    """l.11: y = r' + gamma * (1 - terminated) * (min(Q1', Q2')(s', a') - ent_coef * log pi(a'|s')); only
+    *termination* cuts the bootstrap: a transition truncated by a time limit bootstraps from its real final
+    observation, which the replay stores."""
+    soft_v = torch.min(next_q1, next_q2) - ent_coef * next_log_prob
     return reward + gamma * (1.0 - terminated.float()) * soft_v
 
 
@@ -225,22 +211,18 @@ def grad_norm(module: nn.Module) -> torch.Tensor:
 # =============================================================================================
 
 class Temperature(nn.Module):
-    """SAC's temperature alpha as log(alpha), tuned (l.14) unless ``--no-autotune``."""
+    """SAC's temperature ``ent_coef`` as its log, tuned (l.14) unless ``--no-autotune``."""
 
-    def __init__(self, alpha_init: float, tuned: bool):
+    def __init__(self, init: float, tuned: bool):
         super().__init__()
-        self.log_alpha = nn.Parameter(torch.full((1,), math.log(alpha_init)), requires_grad=tuned)
-
-    @property
-    def alpha(self) -> float:
-        return float(self.log_alpha.detach().exp())
+        self.log_ent_coef = nn.Parameter(torch.full((1,), math.log(init)), requires_grad=tuned)
 
 
 def train(args: Args, task) -> dict:
     # ---- not in the pseudocode: seeds, envs --------------------------------------------------
     rng = seed_everything(args.seed)                                 # replay sampling draws
     device = torch.device(args.device)
-    envs = make_vector_env(task, args.num_envs, args.seed, train=True, alpha=args.alpha_v)
+    envs = make_vector_env(task, args.num_envs, args.seed, train=True, alpha=args.alpha_v)   # alpha: predicate weights
     obs_space, act_space = envs.single_observation_space, envs.single_action_space
     n_envs = args.num_envs
     obs_dim, act_dim = int(np.prod(obs_space.shape)), int(np.prod(act_space.shape))
@@ -252,10 +234,10 @@ def train(args: Args, task) -> dict:
     qf_target.load_state_dict(qf.state_dict())
     q_optim = torch.optim.Adam(qf.parameters(), lr=args.learning_rate, fused=True)        # fused: one kernel, same rule
     actor_optim = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, fused=True)
-    target_entropy = -float(act_dim)                                # Sec. IV-D: auto-tuned alpha
+    target_entropy = -float(act_dim)                                # Sec. IV-D: auto-tuned temperature
     temp = Temperature(args.alpha_init, args.autotune).to(device)
-    alpha_optim = torch.optim.Adam([temp.log_alpha], lr=args.learning_rate, foreach=True) if args.autotune else None
-    alpha = temp.alpha
+    ent_coef_optim = torch.optim.Adam([temp.log_ent_coef], lr=args.learning_rate, foreach=True) if args.autotune else None
+    ent_coef = temp.log_ent_coef.exp().item()
     # the hook exists only when the prior is on, so that h-sac --beta0 0 runs SAC's exact operations
     hook = PriorHook(args, obs_space, act_space, args.device) if args.beta0 > 0 else None
     rb = ReplayBuffer(args.buffer_size, n_envs, obs_space, act_space,
@@ -272,7 +254,7 @@ def train(args: Args, task) -> dict:
     # not in the pseudocode: run folder, evaluation, checkpoints, the non-finite guard, the audit trail
     keeper = Keeper(args, task, envs, {"actor": actor, "critic": qf, "target_critic": qf_target,
                                        "temperature": temp, "q_optim": q_optim, "actor_optim": actor_optim,
-                                       "alpha_optim": alpha_optim, "replay": rb, "hook": hook},
+                                       "ent_coef_optim": ent_coef_optim, "replay": rb, "hook": hook},
                     METRICS, rngs={"replay": rng}, hook=hook, candidates=args.num_candidates)
     global_step, stats, sir_kl = 0, {}, float("nan")
     keeper.run.start()
@@ -281,7 +263,7 @@ def train(args: Args, task) -> dict:
             state = keeper.resume()
             obs, info, phi_s, global_step, stats, sir_kl = (state[k] for k in ("obs", "info", "phi_s", "step",
                                                                                "stats", "sir_kl"))
-            alpha = temp.alpha
+            ent_coef = temp.log_ent_coef.exp().item()
         else:
             obs, info = envs.reset(seed=args.seed)
             phi_s = vector_phi(info, n_envs)                         # Phi(s) of the current obs
@@ -329,10 +311,8 @@ def train(args: Args, task) -> dict:
             keeper.audit.reward(step_t, rewards, r_shaped, psi_s, info, terminated, truncated)     # Sec. III-D
 
             # l.9: store (s, a, r', s'_real, terminated); s'_real is the final obs where an episode ended
-            extras = {}
-            if hook is not None:
-                extras = dict(reward=rewards, phi_s=phi_s, phi_next=phi_next,
-                              violation=final_info_field(info, "violation", done))
+            extras = {} if hook is None else dict(reward=rewards, phi_s=phi_s, phi_next=phi_next,
+                                                  violation=final_info_field(info, "violation", done))
             rb.add(obs, actions, r_shaped, terminated, truncated, real_next_obs(next_obs, info, done), **extras)
             obs, phi_s, psi_s = next_obs, vector_phi(info, n_envs), info.get("psi")
 
@@ -341,26 +321,24 @@ def train(args: Args, task) -> dict:
                 for _ in range(args.updates_per_step):
                     b = rb.sample(args.batch_size, rng)
                     b_obs, b_next = to_t(b.obs).reshape(args.batch_size, -1), to_t(b.next_obs).reshape(args.batch_size, -1)
-                    b_act = to_t(b.actions)
                     with torch.no_grad():
                         # l.10: a' ~ pi_theta(.|s')
                         next_a, next_logp = actor.sample(b_next, 1)
                         tq1, tq2 = qf_target(b_next, next_a[:, 0])
                         # l.11: soft TD target on r', cut only by termination
-                        y = soft_td_target(to_t(b.rewards), to_t(b.terminated), tq1, tq2, next_logp[:, 0], alpha,
-                                           args.gamma)
+                        y = soft_td_target(to_t(b.rewards), to_t(b.terminated), tq1, tq2, next_logp[:, 0], ent_coef, args.gamma)
                     # l.12: critic regression
-                    q1, q2 = qf(b_obs, b_act)
+                    q1, q2 = qf(b_obs, to_t(b.actions))
                     qf_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
                     q_optim.zero_grad()
                     qf_loss.backward()
                     keeper.check(global_step, critic_loss=qf_loss, critic_gradient_norm=grad_norm(qf))   # the guard
                     q_optim.step()
 
-                    # l.13: actor -- maximise min Q - alpha log pi (reparameterised)
+                    # l.13: actor -- maximise min Q - ent_coef log pi (reparameterised)
                     pi_a, logp = actor.sample(b_obs, 1)
                     pi_a, logp = pi_a[:, 0], logp[:, 0]
-                    actor_loss = (alpha * logp - qf(b_obs, pi_a).min(dim=0).values).mean()
+                    actor_loss = (ent_coef * logp - qf(b_obs, pi_a).min(dim=0).values).mean()
                     actor_optim.zero_grad()
                     actor_loss.backward()
                     keeper.check(global_step, actor_loss=actor_loss, actor_gradient_norm=grad_norm(actor))
@@ -368,16 +346,17 @@ def train(args: Args, task) -> dict:
 
                     # l.14: temperature towards entropy -action_dim
                     if args.autotune:
-                        alpha_loss = -(temp.log_alpha * (logp.detach() + target_entropy)).mean()
-                        keeper.check(global_step, temperature_loss=alpha_loss)
-                        alpha_optim.zero_grad()
-                        alpha_loss.backward()
-                        alpha_optim.step()
-                        alpha = temp.alpha
+                        ent_coef_loss = -(temp.log_ent_coef * (logp.detach() + target_entropy)).mean()
+                        keeper.check(global_step, temperature_loss=ent_coef_loss)
+                        ent_coef_optim.zero_grad()
+                        ent_coef_loss.backward()
+                        ent_coef_optim.step()
+                        ent_coef = temp.log_ent_coef.exp().item()
 
-                    # l.15: Polyak averaging of the target critics
-                    with torch.no_grad():
-                        torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
+                    # l.15: Polyak averaging Q_i' <- tau Q_i + (1 - tau) Q_i', as lerp Q_i' + tau (Q_i - Q_i')
+                    # (the first form written out rounds differently in the last bit: the golden runs change)
+                    for target_param, param in zip(qf_target.parameters(), qf.parameters()):
+                        target_param.data.lerp_(param.data, args.tau)
 
                     # l.16 (H-SAC): the batch's TD errors feed the hashed memory (docs/design.md §3, source 2);
                     # bheda's next-state spread is the twin target critics' variance (Q1' - Q2')^2 / 4
@@ -385,15 +364,14 @@ def train(args: Args, task) -> dict:
                         delta = (0.5 * (q1 + q2) - y).detach().cpu().numpy()
                         hook.observe(b.obs, b.actions, delta, b.extras["reward"], b.extras["phi_s"], b.extras["phi_next"],
                                      b.extras["violation"] > 0.5, next_qvar=((tq1 - tq2) ** 2 / 4.0).cpu().numpy())
-                    stats = {"qf_loss": qf_loss.item(), "actor_loss": actor_loss.item(), "alpha": alpha,
+                    stats = {"qf_loss": qf_loss.item(), "actor_loss": actor_loss.item(), "alpha": ent_coef,
                              "entropy": float(-logp.detach().mean()), "q_mean": float(q1.detach().mean())}
 
             # ---- not in the pseudocode: logs, evaluation, early stopping -------------------------------
             if stats and global_step % args.log_every < n_envs:
                 keeper.log(global_step, beta_t=beta_t, sir_kl=sir_kl, **stats)
             keeper.maybe_evaluate(global_step, policy, beta_t)
-        summary = keeper.finish(global_step, policy, beta_schedule(args.beta0, global_step, args.total_steps,
-                                                                   args.beta_anneal))
+        summary = keeper.finish(global_step, policy, beta_schedule(args.beta0, global_step, args.total_steps, args.beta_anneal))
     except RUN_FAILURES as exc:                                 # not in the pseudocode: mark the run failed
         summary = keeper.fail(exc, global_step)
     finally:

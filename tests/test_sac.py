@@ -115,7 +115,7 @@ def test_soft_td_target_on_a_hand_built_batch():
     terminated = torch.tensor([0.0, 1.0, 0.0])
     q1, q2 = torch.tensor([10.0, 10.0, 4.0]), torch.tensor([12.0, 8.0, 3.0])
     logp = torch.tensor([-1.0, 2.0, 0.5])
-    y = sac.soft_td_target(reward, terminated, q1, q2, logp, alpha=0.2, gamma=0.9)
+    y = sac.soft_td_target(reward, terminated, q1, q2, logp, ent_coef=0.2, gamma=0.9)
     expect = torch.tensor([1.0 + 0.9 * (10.0 + 0.2),      # min(10, 12) - 0.2 * (-1)
                            -1.0,                          # terminated: no bootstrap at all
                            0.5 + 0.9 * (3.0 - 0.2 * 0.5)])  # truncated: bootstraps from the final obs
@@ -206,8 +206,9 @@ def test_the_replay_holds_the_shaped_reward(tmp_path, monkeypatch):
 
 
 def test_the_temperature_moves_towards_the_target_entropy(tmp_path):
-    """l.14: minimising -log(alpha) (log pi + target), target = -action_dim, one Adam step moves log alpha
-    by lr against the sign of (entropy - target): the first logged alpha is exp(-+ lr)."""
+    """l.14: minimising -log(ent_coef) (log pi + target), target = -action_dim, one Adam step moves
+    log ent_coef by lr against the sign of (entropy - target): the first logged temperature (the
+    ``alpha`` column) is exp(-+ lr)."""
     args, task = corridor_args(sac, "sac", tmp_path, continuous=True, total_steps=80, learning_starts=40,
                                batch_size=16, log_every=1)
     d = sac.train(args, task)["run_dir"]
