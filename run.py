@@ -143,6 +143,12 @@ def main(argv: list[str] | None = None) -> int:
     if any(a.startswith("--explain") for a in argv):
         return explain_main(argv)
 
+    from hp_hr.speed import forced
+    try:
+        forced()                       # HPHR_KERNELS: refused now if unknown, before a grid starts its runs
+    except ValueError as exc:
+        usage_exit(str(exc))
+
     if "," in known.algo or any(a.startswith(("--seeds", "--protocol", "--report")) for a in argv):
         from protocol import grid
         try:
@@ -179,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
         preflight(args, task)          # the env's spaces and psi on the first observation, before any file
     except (TaskError, UsageError) as exc:
         usage_exit(str(exc))
+    from runkeeper.cli import prior_label
+    print(f"prior: {prior_label(args)}", flush=True)
     try:
         summary = module.train(args, task)
     except UsageError as exc:          # refused at start (the run folder, the checkpoint, --out)

@@ -48,13 +48,13 @@ WRAPPED = (
     ("ReplayBuffer.add", "runkeeper.replay", "ReplayBuffer.add", 0),
     ("ReplayBuffer.sample", "runkeeper.replay", "ReplayBuffer.sample", 0),
     ("PriorHook.scores", "hp_hr.hooks", "PriorHook.scores", 0),
-    ("projections (also updates)", "hp_hr.fast", "CompiledPath.projections", 1),
-    ("frame projections", "hp_hr.fast", "CompiledPath._frame_projections", 2),
-    ("kernels.decide_discrete", "hp_hr.fast", "kernels.decide_discrete", 1),
+    ("projections (also updates)", "hp_hr.speed.fast", "CompiledPath.projections", 1),
+    ("frame projections", "hp_hr.speed.fast", "CompiledPath._frame_projections", 2),
+    ("kernels.decide_discrete", "hp_hr.speed.fast", "kernels.decide_discrete", 1),
     ("HeuristicPrior.score", "hp_hr.prior", "HeuristicPrior.score", 1),
     ("PriorHook.observe", "hp_hr.hooks", "PriorHook.observe", 0),
-    ("codes_for_update", "hp_hr.fast", "CompiledPath.codes_for_update", 1),
-    ("kernels.update_table", "hp_hr.fast", "kernels.update_table", 1),
+    ("codes_for_update", "hp_hr.speed.fast", "CompiledPath.codes_for_update", 1),
+    ("kernels.update_table", "hp_hr.speed.fast", "kernels.update_table", 1),
 )
 
 

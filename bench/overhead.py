@@ -8,6 +8,7 @@
     python bench/overhead.py --paper --pairs 3 --scale 0.5   # the paper pairs only (issue 19's goal)
     python bench/overhead.py --paper --matched    # H-variant at beta0 = lambda = 1e-9: the same play
     python bench/overhead.py --matched --stub-hook --cases dqn-Pong   # also H with the prior's two calls stubbed
+    python bench/overhead.py --prior reference    # the H-variant on the prior's numpy reference
 
 Pairs: dqn/h-dqn, a2c/h-a2c, ppo/h-ppo on CartPole-v1 (no lookahead) and MiniGrid-DoorKey-5x5
 (lookahead: the task's exact model predicts every action's reward, Phi and violation), sac/h-sac on
@@ -49,6 +50,10 @@ shaping term, the replay's extra fields, the TD errors and Var Qbar it feeds bac
 end-to-end overhead is the prior's, including what its calls cost the code around them (a call
 that evicts the caches slows the next torch op too), which the "hook %" column cannot see.  With
 zero scores the argmax and the draws are the base's, so use it with ``--matched`` for the same play.
+
+``--prior`` picks the path the H-variant's prior runs: ``compiled`` (``--fast-prior``, what grids
+run; the default) or ``reference`` (the numpy code of ``hp_hr``, what ``run.py`` runs by default).
+Both give the same numbers, so the two tables differ only in the prior's cost.
 """
 from __future__ import annotations
 
@@ -193,19 +198,24 @@ def main(argv: list[str] | None = None) -> int:
                    help="H-variant at beta0 = lambda = 1e-9: all of HP/HR's code runs, the play stays the base's")
     p.add_argument("--stub-hook", action="store_true",
                    help="also time the H-variant with the prior's two calls stubbed: what its other lines cost")
+    p.add_argument("--prior", default="compiled", choices=("compiled", "reference"),
+                   help="the H-variant's prior: the compiled path (--fast-prior, as grids run it) or the numpy reference")
     a = p.parse_args(argv)
     names = list(PAPER_CASES) if a.paper else chosen_cases(p, a.cases, CASES)
     if a.smoke:
         a.pairs, names = 1, [c for c in names if c in SMOKE_CASES]
-    m = print_machine("HP/HR overhead: base vs H-variant, training CPU time (pairs A B, B A, ...)")
+    m = print_machine("HP/HR overhead: base vs H-variant, training CPU time (pairs A B, B A, ...); prior: "
+                      + ("compiled (numba)" if a.prior == "compiled" else "numpy reference"))
     print("# seconds of CPU time of the process (time.process_time, robust to other jobs); wall-clock beside it")
     print(f"{'case':<19} {'lookahead':>9} {'steps':>7} {'base s':>7} {'H s':>7} {'overhead % CPU median [range]':>30}"
           f" {'overhead % wall median [range]':>31} {'hook % median [range]':>22}"
           + (f" {'same play':>9}" if a.matched else "")
           + (f" {'outside hook % median [range]':>30}" if a.stub_hook else ""))
     h_extra = ["--beta0", "1e-9", "--lam", "1e-9"] if a.matched else []
+    path = [] if a.prior == "compiled" else ["--no-fast-prior"]           # after throughput's --fast-prior
+    h_extra += path
     HookClock.install()
-    results = {"machine": m, "cases": {}}
+    results = {"machine": m, "prior": a.prior, "cases": {}}
     with tempfile.TemporaryDirectory(prefix="hphr-overhead-") as out:
         for name in names:
             algo, env, steps, smoke_steps, extra = CASES[name]
@@ -250,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
                                       "hook_pct": hook.tolist(), "matched": a.matched, "same_play": same,
                                       "stub_cpu_s": stub_t}
             if a.profile:
-                print(profile_h_run("h-" + algo, env, steps, extra, out))
+                print(profile_h_run("h-" + algo, env, steps, extra + path, out))
     paper = [n for n in names if n in PAPER_CASES]
     if paper and not a.smoke:
         worst = max(paper, key=lambda n: np.median(results["cases"][n]["overhead_cpu_pct"]))

@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """The prior's own cost per call: ``PriorHook.scores`` and ``PriorHook.observe`` at each paper pair's
-shapes, the numpy reference against the compiled path (hp_hr/kernels.py), alternating A B A B.
+shapes, the numpy reference against the compiled path (hp_hr/speed/kernels.py), alternating A B A B.
 
     python bench/prior_path.py                  # every shape below, 5 A/B pairs of 2,000 calls
     python bench/prior_path.py --cases h-dqn-Pong --pairs 9
@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 from throughput import chosen_cases, median_range, print_machine  # noqa: E402
 
-from hp_hr import kernels  # noqa: E402
+from hp_hr.speed import kernels  # noqa: E402
 from hp_hr.hooks import PriorHook  # noqa: E402
 
 # name -> (task (image tasks: the frames' source), observation shape, dtype, actions (int: discrete A; tuple: continuous D, K candidates),
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         a.pairs, a.calls = 1, 130
     if not kernels.AVAILABLE:
         print("# numba is not installed: only the numpy reference can be timed")
-    print_machine("the prior per call: numpy reference vs compiled (hp_hr/kernels.py), alternating A B A B")
+    print_machine("the prior per call: numpy reference vs compiled (hp_hr/speed/kernels.py), alternating A B A B")
     print(f"{'case':<22} {'ref scores us':>13} {'fast scores us':>14} {'ratio':>20} {'ref observe us':>14}"
           f" {'fast observe us':>15} {'ratio':>20}")
     for name in names:

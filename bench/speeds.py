@@ -63,7 +63,7 @@ def child(algo: str, env: str, steps: int, episodes: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         argv = ["--algo", algo, "--env", env, "--total-steps", str(steps), "--eval-every", str(10 * steps),
                 "--eval-episodes", str(episodes), "--out", tmp, "--quiet", "--no-audit", "--checkpoint-every", "0",
-                "--no-early-stop", *extra]
+                "--no-early-stop", "--fast-prior", *extra]
         t0 = time.process_time()
         code = entry.main(argv)
         total = time.process_time() - t0

@@ -159,7 +159,7 @@ def our_run_args(algo: str, env: str, seed: int, total: int, extra: list[str] | 
     argv = ["--algo", algo, "--env", env, "--seed", str(seed), "--total-steps", str(total),
             "--eval-every", str(total), "--eval-episodes", "1", "--quiet", "--no-audit", "--no-early-stop",
             "--checkpoint-every", "0", "--out", out or tempfile.mkdtemp(prefix="hphr-bench-"),
-            "--fresh", *(extra or [])]
+            "--fresh", "--fast-prior", *(extra or [])]        # the prior's compiled path, as grids run it
     args = from_namespace(module.Args, parser.parse_args(argv))
     task = resolve_task(args, get_task(env))
     args = resolve(args, task)

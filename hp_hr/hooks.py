@@ -12,17 +12,16 @@ When the prior is off (beta0 = 0) the algorithm does not call the hook at all, s
 H-variant with beta0 = lambda = 0 execute the same operations and draw the same random numbers.
 
 Two implementations of the same numbers: ``raw`` + ``HeuristicPrior.__call__`` (and
-``HashedMemory.update``) are the numpy reference, written stage by stage as the paper states them;
-with numba installed ``scores`` and ``observe`` run the compiled path of ``hp_hr/fast.py`` instead
-(about five calls per decision instead of fifty; the same numbers, tests/test_kernels.py).
+``HashedMemory.update``) are the numpy reference, written stage by stage as the paper states them,
+and what a run executes by default; with ``--fast-prior`` (``args.fast_prior``) ``scores`` and
+``observe`` run the compiled path of ``hp_hr/speed/`` instead (about five calls per decision
+instead of fifty; the same numbers, tests/test_kernels.py).
 """
 from __future__ import annotations
 
 import numpy as np
 from gymnasium import spaces
 
-from hp_hr import kernels
-from hp_hr.fast import CompiledPath
 from hp_hr.memory import HashedMemory
 from hp_hr.prior import HeuristicPrior
 from hp_hr.subscores import centred_q, lookahead_from_info, progress_signal, raw_subscores
@@ -49,10 +48,14 @@ class PriorHook:
             self.candidates = None
             self.memory = HashedMemory(obs_dim, bits=memory_bits, size=memory_size, seed=args.seed + 1,
                                        obs_scale=scale, action_low=action_space.low, action_high=action_space.high)
-        #: the compiled stages (hp_hr/fast.py, hp_hr/kernels.py) where numba is there, else None: the
-        #: numpy reference of this file, memory.py, subscores.py and prior.py runs
-        use = kernels.ENABLED if compiled is None else bool(compiled and kernels.AVAILABLE)
-        self.fast = CompiledPath(self, frames=obs_space.dtype == np.uint8 and obs_dim >= 1024) if use else None
+        #: the compiled stages (hp_hr/speed/) under --fast-prior (``compiled`` overrides it), else None:
+        #: the numpy reference of this file, memory.py, subscores.py and prior.py runs
+        self.fast = None
+        if (getattr(args, "fast_prior", False) if compiled is None else compiled):
+            from hp_hr.speed import available
+            if available():
+                from hp_hr.speed.fast import CompiledPath
+                self.fast = CompiledPath(self, frames=obs_space.dtype == np.uint8 and obs_dim >= 1024)
 
     def raw(self, obs: np.ndarray, advantage: np.ndarray | None, info: dict | None = None,
             phi_s: np.ndarray | None = None, candidates: np.ndarray | None = None) -> np.ndarray:

@@ -152,7 +152,7 @@ class Job:
                "--out", str(out)]
         if self.tag:
             cmd += ["--tag", self.tag]
-        return cmd + list(self.flags) + ["--quiet"]
+        return cmd + ["--fast-prior"] + list(self.flags) + ["--quiet"]      # the prior's compiled path: same bits
 
     def label(self) -> str:
         return f"{self.method} {self.task} seed {self.seed}"
@@ -371,7 +371,7 @@ def _config_diff(job: Job, folder: Path) -> list[str] | None:
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
     want = {"algo": job.algo, "env": job.task, "seed": job.seed, "tag": job.tag,
-            **{k: v for k, v in flag_values(job.flags).items() if k not in ("quiet", "out", "fresh", "resume")}}
+            **{k: v for k, v in flag_values(job.flags).items() if k not in ("quiet", "out", "fresh", "resume", "fast_prior")}}
     return [f"{k}={args.get(k, '?')}->{want[k]}" for k, v in want.items() if k not in args or not _same(v, args[k])]
 
 

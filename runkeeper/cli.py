@@ -10,10 +10,12 @@ import argparse
 import dataclasses
 import math
 import re
+import sys
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hp_hr import speed
 from hp_hr.potential import check_simplex
 from hp_hr.prior import prior_weights
 from hp_hr.variants import VARIANTS
@@ -127,6 +129,7 @@ class CommonArgs:
     audit_records: int = arg(2000, "at most this many decision (and reward) records in audit.jsonl")
     track: str = arg("", "also log to TensorBoard event files in the run folder (tensorboard), or to Weights & Biases synced from them (wandb: pip install wandb)")
     capture_video: bool = arg(False, "record the first episode of each evaluation as mp4 in the run folder's videos/ (tasks that render; needs moviepy)")
+    fast_prior: bool = arg(False, "compute the prior on its compiled path (hp_hr/speed/, numba): the numpy reference's numbers, faster; grids and benchmarks pass it")
 
     # filled in by ``resolve``
     weights_v: tuple = arg((), "resolved prior weights", cli=False)
@@ -198,6 +201,7 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
         raise UsageError(f"--audit-records: must be >= 1, got {args.audit_records}")
     if args.threads < 1:
         raise UsageError(f"--threads: must be >= 1, got {args.threads}")
+    resolve_prior_path(args)
     try:
         drop = [d.strip() for d in args.drop.split(",") if d.strip()]
         args.weights_v = tuple(prior_weights(_parse_floats(args.weights, "--weights"), drop or None).tolist())
@@ -223,6 +227,33 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
             raise UsageError(f"--device {args.device}: torch sees {torch.cuda.device_count()} CUDA device(s), "
                              f"cuda:0 to cuda:{torch.cuda.device_count() - 1}")
     return args
+
+
+def resolve_prior_path(args) -> None:
+    """Set ``args.fast_prior`` to the path the prior will run: ``--fast-prior``, unless ``HPHR_KERNELS``
+    forces one (``hp_hr/speed/__init__.py``).  ``--fast-prior`` without numba warns and runs the
+    numpy reference (the same numbers, so a grid still runs where numba is missing); a forced
+    ``HPHR_KERNELS=numba`` without numba, or an unknown value, is a ``UsageError``."""
+    try:
+        force = speed.forced()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if force is not None:
+        args.fast_prior = force
+    if args.fast_prior and args.beta0 > 0 and not speed.available():
+        if force:
+            raise UsageError(f"{speed.ENV}=numba: numba is not installed; pip install -r requirements.txt, or unset "
+                             f"{speed.ENV} to run the numpy reference")
+        print("warning: --fast-prior: numba is not installed, so the prior runs its numpy reference (the same "
+              "numbers, slower); pip install -r requirements.txt for the compiled path", file=sys.stderr)
+        args.fast_prior = False
+
+
+def prior_label(args) -> str:
+    """Which path computes the prior of a run (its first printed line, config.json's ``prior``)."""
+    if not (getattr(args, "beta0", 0) or 0) > 0:
+        return "off (beta0 = 0)"
+    return speed.label(bool(getattr(args, "fast_prior", False)))
 
 
 def add_dataclass_args(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = ()) -> None:

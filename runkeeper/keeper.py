@@ -58,7 +58,7 @@ CHECKPOINT_FORMAT = 3          # 3: episode statistics in the envs (RecordEpisod
 READABLE_FORMATS = (2, CHECKPOINT_FORMAT)
 #: arguments a continuation may change: they alter nothing that is computed
 RESUME_FREE = ("resume", "fresh", "quiet", "device", "threads", "checkpoint_every", "out", "audit", "audit_records",
-               "track", "capture_video")
+               "track", "capture_video", "fast_prior")
 LOG_BYTES = 64 * 2 ** 20
 #: what stops a run during training and marks it failed (summary.json, exit 1): a non-finite number,
 #: predicates that break their contract after the first observation, a disk that fills up

@@ -37,6 +37,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from runkeeper.cli import prior_label
 from runkeeper.files import atomic_write, write_json_atomic
 
 #: eval_steps: the env steps the evaluation simulated (every sub-env steps until the longest episode
@@ -234,7 +235,7 @@ class Run:
                   "task": {"name": task.name, "gym_id": task.gym_id, "domain": task.domain,
                            "network": task.network, "note": task.note,
                            "predicates": list(task.predicate_names)},
-                  "versions": versions(), "git_commit": git_commit(),
+                  "prior": prior_label(args), "versions": versions(), "git_commit": git_commit(),
                   "machine": {"node": platform.node(), "platform": platform.platform(),
                               "processor": platform.processor(), "cpus": os.cpu_count(), **cpu_kind()},
                   "command": sys.argv}

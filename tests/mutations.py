@@ -34,13 +34,14 @@ class Mutation:
     old: str
     new: str
     tests: tuple[str, ...]  # pytest node ids or "file::-k expression" selections
-    env: tuple[tuple[str, str], ...] = ()   # set for the tests: NUMPY runs the prior's numpy reference
+    env: tuple[tuple[str, str], ...] = ()   # set for the tests: COMPILED forces the prior's compiled path
 
 
-# the prior has two paths (hp_hr/hooks.py): numba's kernels (hp_hr/kernels.py) where numba is
-# installed, else the numpy reference.  A mutation of the reference runs its tests on the reference,
-# and each is repeated on the kernel, so that both paths the suite may take are shown to bite.
-NUMPY = (("HPHR_KERNELS", "numpy"),)
+# the prior has two paths (hp_hr/hooks.py): the numpy reference, which runs by default, and the
+# compiled path of hp_hr/speed/ (--fast-prior).  A mutation of the reference runs its tests on the
+# default path; each is repeated on the kernels with HPHR_KERNELS=numba, which forces the compiled
+# path into every hook the tests build, so that both paths are shown to bite.
+COMPILED = (("HPHR_KERNELS", "numba"),)
 
 
 M = Mutation
@@ -66,34 +67,34 @@ MUTATIONS = (
     # ---- the prior (Sec. III-A) --------------------------------------------------------------
     M("prior-no-clip", "Sec. III-A: drop the clip of the z-scores to [-1, 1]", "hp_hr/prior.py",
       "return np.minimum(h_hat, self.clip, out=h_hat)", "return (x - self.norm.mean) / self.norm.std",
-      ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",), NUMPY),
+      ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",)),
     M("prior-no-zscore", "Sec. III-A: drop the online z-score (clip the raw sub-scores)", "hp_hr/prior.py",
       "h_hat = (x - self.norm.mean) / self.norm.std", "h_hat = x.copy()",
-      ("tests/test_dqn.py::test_h_dqn_acts_by_alg1_l5_l6_with_the_prior",), NUMPY),
+      ("tests/test_dqn.py::test_h_dqn_acts_by_alg1_l5_l6_with_the_prior",)),
     M("dana-wrong-sign", "Sec. III-A: dana with the wrong sign", "hp_hr/subscores.py",
       "raw[..., 1] = progress", "raw[..., 1] = -progress",
-      ("tests/test_a2c.py::test_h_a2c_acts_from_pi_prime",), NUMPY),
-    M("kernel-no-clip", "Sec. III-A, compiled path: drop the clip of the z-scores", "hp_hr/kernels.py",
+      ("tests/test_a2c.py::test_h_a2c_acts_from_pi_prime",)),
+    M("kernel-no-clip", "Sec. III-A, compiled path: drop the clip of the z-scores", "hp_hr/speed/kernels.py",
       "            if z < -clip:                               # np.maximum / np.minimum: NaN stays NaN\n"
       "                z = -clip\n            if z > clip:\n                z = clip\n", "",
-      ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",)),
-    M("kernel-no-zscore", "Sec. III-A, compiled path: drop the online z-score", "hp_hr/kernels.py",
+      ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",), COMPILED),
+    M("kernel-no-zscore", "Sec. III-A, compiled path: drop the online z-score", "hp_hr/speed/kernels.py",
       "z = (x[i, j] - mean[j]) / std[j]", "z = x[i, j]",
-      ("tests/test_dqn.py::test_h_dqn_acts_by_alg1_l5_l6_with_the_prior",)),
-    M("kernel-dana-wrong-sign", "Sec. III-A, compiled path: dana with the wrong sign", "hp_hr/kernels.py",
+      ("tests/test_dqn.py::test_h_dqn_acts_by_alg1_l5_l6_with_the_prior",), COMPILED),
+    M("kernel-dana-wrong-sign", "Sec. III-A, compiled path: dana with the wrong sign", "hp_hr/speed/kernels.py",
       "raw[b, a, 1] = prog ", "raw[b, a, 1] = -prog ",
-      ("tests/test_a2c.py::test_h_a2c_acts_from_pi_prime",)),
+      ("tests/test_a2c.py::test_h_a2c_acts_from_pi_prime",), COMPILED),
     M("kernel-centre-plain-sum", "Sec. III-A danda (DQN), compiled path: Q's mean by a plain loop, not numpy's",
-      "hp_hr/kernels.py", "    if n < 8:\n        for i in range(n):", "    if n < 10 ** 9:\n        for i in range(n):",
+      "hp_hr/speed/kernels.py", "    if n < 8:\n        for i in range(n):", "    if n < 10 ** 9:\n        for i in range(n):",
       ("tests/test_kernels.py::test_centred_q_sums_each_row_in_numpys_order",)),
     M("kernel-centre-long-rows", "Sec. III-A danda (DQN), compiled path: centre rows beyond PAIRWISE_MAX too",
-      "hp_hr/fast.py", "advantage.shape[1] <= kernels.PAIRWISE_MAX", "advantage.shape[1] > 0",
+      "hp_hr/speed/fast.py", "advantage.shape[1] <= kernels.PAIRWISE_MAX", "advantage.shape[1] > 0",
       ("tests/test_kernels.py::test_a_dqn_stream_centres_q_and_zeroes_the_spread_of_absorbing_states_on_both_paths",)),
     M("dqn-danda-uncentred", "Sec. III-A danda (DQN): A_hat = Q instead of Q - mean Q", "hp_hr/hooks.py",
       "                advantage = centred_q(advantage)\n", "                advantage = np.asarray(advantage)\n",
       ("tests/test_kernels.py::test_a_dqn_stream_centres_q_and_zeroes_the_spread_of_absorbing_states_on_both_paths",)),
     M("kernel-danda-uncentred", "Sec. III-A danda (DQN), compiled path: A_hat = Q instead of Q - mean Q",
-      "hp_hr/kernels.py", "a_hat = centred(adv) if centre else adv.astype(np.float64)", "a_hat = adv.astype(np.float64)",
+      "hp_hr/speed/kernels.py", "a_hat = centred(adv) if centre else adv.astype(np.float64)", "a_hat = adv.astype(np.float64)",
       ("tests/test_kernels.py::test_a_dqn_stream_centres_q_and_zeroes_the_spread_of_absorbing_states_on_both_paths",)),
     M("dqn-danda-not-centred", "Sec. III-A danda (H-DQN): Q passed as A_hat, uncentred", "algorithms/dqn.py",
       "hook.scores(obs, q, info, phi_s, numpy=True, centre=True)", "hook.scores(obs, q, info, phi_s, numpy=True)",
@@ -102,11 +103,14 @@ MUTATIONS = (
       "next_qvar,\n                                     absorbing=b.terminated)", "next_qvar)",
       ("tests/test_golden.py::test_golden_run_is_unchanged[h-dqn-CartPole]",)),
     M("kernel-spread-kept-at-absorbing", "bheda (DQN), compiled path: Var Qbar(s') kept where s' is absorbing",
-      "hp_hr/kernels.py", "sq += float(next_qvar[i] * (one - absorbing[i]))", "sq += float(next_qvar[i])",
+      "hp_hr/speed/kernels.py", "sq += float(next_qvar[i] * (one - absorbing[i]))", "sq += float(next_qvar[i])",
       ("tests/test_kernels.py::test_a_dqn_stream_centres_q_and_zeroes_the_spread_of_absorbing_states_on_both_paths",)),
     M("spread-kept-at-absorbing", "bheda (DQN): Var Qbar(s') kept where s' is absorbing", "hp_hr/hooks.py",
       "next_qvar = np.asarray(next_qvar) * (1.0 - np.asarray(absorbing))", "next_qvar = np.asarray(next_qvar)",
       ("tests/test_kernels.py::test_a_dqn_stream_centres_q_and_zeroes_the_spread_of_absorbing_states_on_both_paths",)),
+    M("prior-default-compiled", "the readable prior is what runs: --fast-prior on by default", "runkeeper/cli.py",
+      "fast_prior: bool = arg(False,", "fast_prior: bool = arg(True,",
+      ("tests/test_prior_path.py::test_a_default_run_executes_subscores_py_and_fast_prior_the_compiled_path",)),
     M("prior-beta-twice", "Sec. III-A: logits + 2 beta_t HP", "hp_hr/prior.py",
       "return logits + beta * hp", "return logits + 2 * beta * hp",
       ("tests/test_ppo.py::test_h_ppo_acts_from_pi_prime_and_keeps_pi_theta_log_probs",)),

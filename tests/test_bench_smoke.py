@@ -5,6 +5,7 @@ these checks only catch a script that no longer runs, e.g. after an algorithm's 
 and the SB3 mapping in bench/throughput.py no longer matches.  Tiny budgets: < 40 s together.
 """
 import importlib.util
+import json
 import os
 import subprocess
 import sys
@@ -38,10 +39,12 @@ def test_throughput_smoke_prints_a_ratio_per_case():
         assert ours > 0 and sb3 > 0 and ratio == pytest.approx(ours / sb3, rel=0.02)
 
 
-def test_overhead_smoke_prints_every_pair_without_lookahead():
-    rows = table_rows(run_script("overhead.py"))
+def test_overhead_smoke_prints_every_pair_without_lookahead(tmp_path):
+    """On the prior's numpy reference (--prior reference); the stub-hook smoke below runs the compiled path."""
+    rows = table_rows(run_script("overhead.py", "--prior", "reference", "--json", str(tmp_path / "o.json")))
     assert [r[0] for r in rows] == ["dqn-CartPole", "a2c-CartPole", "ppo-CartPole", "sac-Pendulum"]
     assert all(r[1] == "no" and float(r[3]) > 0 and float(r[4]) > 0 for r in rows)
+    assert json.loads((tmp_path / "o.json").read_text())["prior"] == "reference"
 
 
 def test_overhead_stub_hook_adds_the_outside_hook_column():

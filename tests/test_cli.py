@@ -138,6 +138,10 @@ CASES: list[Case] = [
     Case("absurd number of evaluation episodes", base("--eval-episodes", "100000"), 2,
          "--eval-episodes: must be between 1 and 1000"),
     Case("a tag that leaves the run layout", base("--tag", "../../../x"), 2, "--tag: '../../../x' is not a plain name"),
+    Case("an unknown value of HPHR_KERNELS (the prior's path)", base(), 2,
+         "HPHR_KERNELS='fast': expected 'numpy' (force the numpy reference) or 'numba'", setup="kernels_fast"),
+    Case("HPHR_KERNELS=numba without numba installed", base(), 2, "HPHR_KERNELS=numba: numba is not installed",
+         setup="kernels_forced_no_numba"),
     Case("unknown component to drop", base("--drop", "nope"), 2, "--drop: unknown component 'nope'"),
     Case("--resume with --fresh", base("--resume", "--fresh"), 2, "--resume and --fresh: choose one"),
     # ---- the machine -----------------------------------------------------------------------------
@@ -290,6 +294,12 @@ def _setup(name: str, tmp: Path, out: Path, target: Path, monkeypatch) -> None:
         monkeypatch.syspath_prepend(str(tmp))
         monkeypatch.setitem(run.ALGOS, "fake", "fake_algo_missing_dep")
         monkeypatch.delitem(sys.modules, "fake_algo_missing_dep", raising=False)
+    elif name == "kernels_fast":
+        monkeypatch.setenv("HPHR_KERNELS", "fast")
+    elif name == "kernels_forced_no_numba":
+        from hp_hr import speed
+        monkeypatch.setenv("HPHR_KERNELS", "numba")
+        monkeypatch.setattr(speed, "available", lambda: False)
     elif name == "no_ray":
         monkeypatch.setitem(sys.modules, "ray", None)
     elif name in ("no_wandb", "no_tensorboard", "no_moviepy"):

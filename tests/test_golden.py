@@ -13,9 +13,22 @@ spec.loader.exec_module(golden)
 
 @pytest.mark.parametrize("case", list(golden.CASES))
 def test_golden_run_is_unchanged(case, tmp_path):
+    """The default run: the prior (where there is one) on its numpy reference."""
+    same_as_recorded(case, golden.run_case(case, tmp_path))
+
+
+@pytest.mark.parametrize("case", list(golden.COMPILED_CASES))
+def test_golden_run_on_the_compiled_prior_is_the_recorded_run(case, tmp_path):
+    """``--fast-prior``: the compiled path writes the reference's recording, bit for bit."""
+    from hp_hr.speed import available
+    if not available():
+        pytest.skip("numba is not installed")
+    same_as_recorded(case, golden.run_case(case, tmp_path, fast_prior=True))
+
+
+def same_as_recorded(case, files):
     recorded = HERE / "golden" / case
     assert recorded.is_dir(), f"no recording for {case}: python tests/golden/record.py {case}"
-    files = golden.run_case(case, tmp_path)
     expected = {p.name: p.read_text() for p in recorded.iterdir()}
     assert set(files) == set(expected), f"{case}: files {sorted(files)} instead of {sorted(expected)}"
     for name, text in files.items():

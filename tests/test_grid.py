@@ -316,6 +316,25 @@ def test_the_old_flag_name_lr_counts_as_learning_rate(tmp_path):
     assert grid.done_status(job, tmp_path) == (True, "")
 
 
+def test_the_grid_runs_the_compiled_prior_and_a_run_from_before_the_flag_counts_as_done(tmp_path):
+    """Every run a grid starts gets --fast-prior (before its own flags, so --no-fast-prior among them
+    wins), and the flag changes no number: a finished run whose config.json has no fast_prior key
+    (made before the flag existed), or the other path's value, is done, not run again."""
+    job = grid.Job("h-ppo", "CartPole-v1", 0, "", ("--total-steps", "100"))
+    cmd = job.command(tmp_path)
+    assert cmd.count("--fast-prior") == 1 and cmd.index("--fast-prior") < cmd.index("--total-steps")
+    folder = job.folder(tmp_path)
+    folder.mkdir(parents=True)
+    (folder / "summary.json").write_text(json.dumps({"status": "finished"}))
+    old = {"algo": "h-ppo", "env": "CartPole-v1", "seed": 0, "tag": "", "total_steps": 100}
+    for config in (old, {**old, "fast_prior": False}, {**old, "fast_prior": True}):
+        (folder / "config.json").write_text(json.dumps({"args": config}))
+        for flags in (job.flags, job.flags + ("--no-fast-prior",), job.flags + ("--fast-prior",)):
+            assert grid.done_status(grid.Job("h-ppo", "CartPole-v1", 0, "", flags), tmp_path) == (True, ""), config
+    (folder / "config.json").write_text(json.dumps({"args": {**old, "total_steps": 200}}))
+    assert grid.done_status(job, tmp_path)[0] is False                   # a real change is still seen
+
+
 def test_a_misspelt_algorithm_or_a_negative_seed_stops_the_grid_before_it_starts(tmp_path):
     with pytest.raises(UsageError, match="did you mean 'h-ppo'"):
         grid.main(["--algo", "ppo,h-pppo", "--env", "T", "--out", str(tmp_path / "runs")])
@@ -513,6 +532,9 @@ def test_real_tiny_grid_through_run_py(tmp_path):
     res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     assert len(list(out.glob("CartPole-v1/*/seed0/summary.json"))) == 2
+    from hp_hr.speed import available
+    config = json.loads((out / "CartPole-v1" / "h-ppo" / "seed0" / "config.json").read_text())
+    assert config["args"]["fast_prior"] is available()      # the grid's runs take the compiled prior
     res2 = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert res2.returncode == 0 and "2 already finished, 0 to run" in res2.stdout
     rep = subprocess.run([sys.executable, "run.py", "--report", str(out)], cwd=REPO, capture_output=True, text=True,

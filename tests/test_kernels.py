@@ -1,4 +1,4 @@
-"""The compiled per-decision path (hp_hr/kernels.py) against the numpy reference: the same bits.
+"""The compiled per-decision path (hp_hr/speed/kernels.py) against the numpy reference: the same bits.
 
 Two hooks with the same seed, one on each path, are fed the same stream of decisions and memory
 updates; every output (HP, h_hat), the memory's table and the z-score statistics must agree byte
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from hp_hr import kernels
+from hp_hr.speed import kernels
 from hp_hr.hooks import PriorHook
 
 pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")

@@ -19,6 +19,15 @@ def test_hp_hr_is_the_method_and_imports_nothing_else_of_the_project():
     assert packages_imported_by("hp_hr") == set()
 
 
+def test_the_speed_path_lives_apart_and_only_the_hook_reaches_it():
+    """hp_hr/speed/ (the prior's compiled path, --fast-prior) is no part of the method: of hp_hr's
+    other modules only hooks.py imports it, so the rest of the method reads without it."""
+    assert {"hp_hr.speed", "hp_hr.speed.fast", "hp_hr.speed.kernels"} <= set(GRAPH)
+    users = {m for m, deps in GRAPH.items() if m.startswith("hp_hr.") and not m.startswith("hp_hr.speed")
+             and any(d.startswith("hp_hr.speed") for d in deps)}
+    assert users == {"hp_hr.hooks"}
+
+
 def test_algorithms_import_only_the_method_and_runkeeper_and_never_each_other():
     assert packages_imported_by("algorithms") <= {"hp_hr", "runkeeper"}
     for m, deps in GRAPH.items():

@@ -105,19 +105,26 @@ def test_sigkill_then_resume_gives_the_uninterrupted_run(algo, tmp_path, capsys)
     same_run(run_dir(ref, "CartPole-v1", algo, 0), folder)
 
 
-def test_sigterm_checkpoints_and_exits_then_resume_is_exact_with_prior_and_audit(tmp_path):
+@pytest.mark.parametrize("first", [(), ("--fast-prior",)], ids=["reference", "compiled-then-reference"])
+def test_sigterm_checkpoints_and_exits_then_resume_is_exact_with_prior_and_audit(first, tmp_path):
+    """The continuation may change the prior's path (--fast-prior is in RESUME_FREE): a run stopped
+    on the compiled path continues on the reference and ends as the uninterrupted reference run."""
+    from hp_hr.speed import available
+    if first and not available():
+        pytest.skip("numba is not installed")
     algo = "h-a2c"
     ref = tmp_path / "ref"
     assert entry.main(argv(algo, ref)) == 0
     out = tmp_path / "term"
     folder = run_dir(out, "CartPole-v1", algo, 0)
-    proc = start_and_wait_for_checkpoint(argv(algo, out), folder)
+    proc = start_and_wait_for_checkpoint(argv(algo, out, *first), folder)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 128 + signal.SIGTERM, err
     assert "SIGTERM" in err and "same command" in err
     assert not (folder / "summary.json").exists()
     ckpt = load_checkpoint(folder)
+    assert json.loads((folder / "config.json").read_text())["args"]["fast_prior"] is bool(first)
     assert {"agent", "optimizer", "hook"} <= set(ckpt["parts"])
     assert ckpt["parts"]["hook"]["memory"]["table"][0].sum() > 0        # the hashed memory was fed
     assert ckpt["envs"] is not None and ckpt["rng"] and {"obs", "info", "phi_s", "window"} <= set(ckpt["loop"])

@@ -12,6 +12,12 @@ MKL's conditional numerical reproducibility (``MKL_CBWR=COMPATIBLE``), one OpenB
 oneDNN's convolutions held to AVX2 (``ONEDNN_MAX_CPU_ISA=AVX2``: ATEN_CPU_CAPABILITY does not reach
 oneDNN, and on an AVX-512 CPU its kernels round the CNN cases' losses differently in the 8th digit).
 The time columns (``wall_s``, ``sps``, ``eval_s``) are dropped; everything else is kept as written.
+
+The prior has two paths (``hp_hr/speed/__init__.py``): the numpy reference, which a run takes by
+default and which the recordings are made with, and the compiled path of ``--fast-prior``.  ``--check``
+runs every case on the reference and every case with a prior (``COMPILED_CASES``) once more with
+``--fast-prior``, against the same recording: both paths must print ``same``.  ``HPHR_KERNELS`` is
+removed from the cases' environment, so that the flag decides.
 """
 from __future__ import annotations
 
@@ -62,6 +68,8 @@ CASES: dict[str, list[str]] = {
                       "--eval-every", "128", "--eval-episodes", "1"],
 }
 FILES = ("evals.csv", "train.csv", "audit.jsonl")
+#: the cases whose prior runs (beta0 > 0): they are checked on the compiled path too
+COMPILED_CASES = tuple(name for name in CASES if name.startswith("h-"))
 
 
 def strip_time(name: str, text: str) -> str:
@@ -79,11 +87,12 @@ def strip_time(name: str, text: str) -> str:
     return out.getvalue()
 
 
-def run_case(name: str, workdir: Path) -> dict[str, str]:
-    """Run one case in ``workdir``; returns {file name: contents without time columns}."""
+def run_case(name: str, workdir: Path, fast_prior: bool = False) -> dict[str, str]:
+    """Run one case in ``workdir`` (the prior on its compiled path with ``fast_prior``); returns
+    {file name: contents without time columns}."""
     argv = [sys.executable, str(ROOT / "run.py"), *CASES[name], "--seed", "0", "--out", str(workdir),
-            "--quiet", "--checkpoint-every", "0", "--audit-records", "40"]
-    env = {**os.environ, **PINNED_ENV}
+            "--quiet", "--checkpoint-every", "0", "--audit-records", "40"] + (["--fast-prior"] if fast_prior else [])
+    env = {k: v for k, v in {**os.environ, **PINNED_ENV}.items() if k != "HPHR_KERNELS"}
     done = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"golden case {name} failed (exit {done.returncode}):\n{done.stderr[-2000:]}")
@@ -104,10 +113,14 @@ def main(argv: list[str] | None = None) -> int:
             files = run_case(name, Path(tmp) / name)
             target = HERE / name
             if ns.check:
-                diff = [f for f in FILES if (target / f).exists() != (f in files)
-                        or (f in files and (target / f).read_text() != files[f])]
-                bad += bool(diff)
-                print(f"{'differs' if diff else 'same   '}  {name} {' '.join(diff)}")
+                paths = [("numpy reference", files)]
+                if name in COMPILED_CASES:
+                    paths.append(("compiled prior", run_case(name, Path(tmp) / (name + "-fast"), fast_prior=True)))
+                for path, got in paths:
+                    diff = [f for f in FILES if (target / f).exists() != (f in got)
+                            or (f in got and (target / f).read_text() != got[f])]
+                    bad += bool(diff)
+                    print(f"{'differs' if diff else 'same   '}  {name} ({path}) {' '.join(diff)}")
             else:
                 target.mkdir(exist_ok=True)
                 for old in target.iterdir():

@@ -1,7 +1,7 @@
-"""The prior's compiled path: what ``PriorHook.scores`` and ``observe`` run when numba is installed.
+"""The prior's compiled path: what ``PriorHook.scores`` and ``observe`` run under ``--fast-prior``.
 
 It computes what the numpy reference computes (``PriorHook.raw``, ``HeuristicPrior.__call__``,
-``HashedMemory.update``), with the stages of ``hp_hr/kernels.py``, and hashes each state once:
+``HashedMemory.update``), with the stages of ``hp_hr/speed/kernels.py``, and hashes each state once:
 
 * **Decisions.**  The cast and scale of the observations into a kept buffer (compiled), one BLAS
   projection for the SimHash bits into another (the reference's own product), then one compiled
@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hp_hr import kernels
+from hp_hr.speed import kernels
 from hp_hr.subscores import centred_q, lookahead_from_info
 
 _NO_F = np.zeros((1, 1))                  # stand-ins for absent arrays (the kernels take fixed types)

@@ -13,7 +13,7 @@ stage:
                       and therefore every sign bit, is the reference's);
 * ``centred``         DQN's A_hat = Q - mean_a Q, with numpy's own summation order;
 * ``frame_step``      image frames: each env's projection carried from its last frame to the new
-                      one by the changed pixels alone (see ``hp_hr/fast.py``);
+                      one by the changed pixels alone (see ``hp_hr/speed/fast.py``);
 * ``raw_discrete`` / ``raw_per_state``   slot hash, table gather, variance and the four raw
                       sub-scores (``HashedMemory.query`` + ``raw_subscores``);
 * ``normalise``       the running z-score update, the z-score and the clip
@@ -30,13 +30,12 @@ fast-math, no fused multiply-add), so the results are bit for bit the same:
 order would fail them, not drift.  The weighted sum ``h_hat @ w`` stays numpy's: it goes to BLAS,
 whose order depends on the shapes (a gemv adds the four products in pairs, a dot product in a row).
 
-numba is optional: without it (or with ``HPHR_KERNELS=numpy`` in the environment) the hook runs the
-numpy reference.  Compiled code is cached beside this file (``__pycache__``), so a new process pays
-the compilation once per machine, not once per run.
+A run takes these kernels with ``--fast-prior`` (``hp_hr/speed/__init__.py`` says how the path is
+chosen).  numba is optional: without it ``--fast-prior`` warns and runs the numpy reference.
+Compiled code is cached beside this file (``__pycache__``), so a new process pays the compilation
+once per machine, not once per run.
 """
 from __future__ import annotations
-
-import os
 
 import numpy as np
 
@@ -46,8 +45,6 @@ except ImportError:                            # pragma: no cover - exercised wh
     numba = None
 
 AVAILABLE = numba is not None
-#: the hook uses these kernels when True; ``HPHR_KERNELS=numpy`` selects the numpy reference
-ENABLED = AVAILABLE and os.environ.get("HPHR_KERNELS", "numba").lower() != "numpy"
 
 _MIX = np.uint64(0x9E3779B97F4A7C15)           # the constants of hp_hr/memory.py
 _MIX2 = np.uint64(0xBF58476D1CE4E5B9)
