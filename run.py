@@ -164,6 +164,12 @@ def main(argv: list[str] | None = None) -> int:
     if any(a.startswith("--explain") for a in argv):
         return explain_main(argv)
 
+    from hp_hr.speed import forced
+    try:
+        forced()                       # HPHR_KERNELS: refused now if unknown, before a grid starts its runs
+    except ValueError as exc:
+        usage_exit(str(exc))
+
     if "," in known.algo or any(a.startswith(("--seeds", "--protocol", "--report")) for a in argv):
         from protocol import grid
         try:
@@ -200,6 +206,8 @@ def main(argv: list[str] | None = None) -> int:
         preflight(args, task)          # the env's spaces and psi on the first observation, before any file
     except (TaskError, UsageError) as exc:
         usage_exit(str(exc))
+    from runkeeper.cli import prior_label
+    print(f"prior: {prior_label(args)}", flush=True)
     steps, unit = planned_steps(args)
     if steps != args.total_steps:      # said at the start: the budget is used in whole units
         print(f"note: --total-steps {args.total_steps} runs as {steps} agent steps ({unit})", file=sys.stderr)
