@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol import report
+from protocol import report, tables
 from protocol.grid import STRENGTH_GRID
 from runkeeper.cli import UsageError
 
@@ -75,7 +75,7 @@ def test_tables_have_the_papers_columns(built):
     root, res = built
     out = Path(res["out"])
     t3a = read_csv(out / "table3a.csv")
-    assert list(t3a[0]) == report.TABLE3_HEAD
+    assert list(t3a[0]) == tables.TABLE3_HEAD
     assert {r["Pair"] for r in t3a} == {"DQN→H-DQN", "PPO→H-PPO"}
     t3e = read_csv(out / "table3e.csv")                     # CartPole is not a paper task
     assert [r["Task"] for r in t3e] == ["CartPole-v1"]
@@ -88,7 +88,7 @@ def test_tables_have_the_papers_columns(built):
     for name in ("table2_aggregate", "table3a", "overhead", "report"):
         assert (out / f"{name}.md").read_text().count("|") > 10
     comp = read_csv(out / "comparisons.csv")
-    assert list(comp[0]) == report.DETAIL_COLS
+    assert list(comp[0]) == tables.DETAIL_COLS
     # Pong-RAM has two pairs: DQN is its primary pair (Sec. VI), PPO goes to the family of the other pairs
     assert {c["family"] for c in comp} == {"primary", "other pairs", "pbrs-ppo", "rnd-ppo", "ablation", "stress"}
 

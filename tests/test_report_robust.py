@@ -18,7 +18,9 @@ import numpy as np
 import pytest
 
 from protocol import endpoints as ep
-from protocol import report
+from protocol import figures, report
+from protocol.aggregates import CURVE_POINTS
+from protocol.comparisons import wilcoxon_floor_note
 from runkeeper.cli import UsageError
 from runkeeper.seeding import PAPER_SEEDS
 
@@ -215,10 +217,10 @@ def test_primary_family_is_one_pair_per_task(tmp_path):
 
 def test_wilcoxon_floor_note_at_the_papers_numbers():
     # n = 10: the smallest exact two-sided p is 2/1024; Holm over the paper's m = 30 gives >= 0.0586
-    note = report.wilcoxon_floor_note("primary", {"n_paired": 10, "m_wilcoxon": 30})
+    note = wilcoxon_floor_note("primary", {"n_paired": 10, "m_wilcoxon": 30})
     assert "2/2^10" in note and "0.0586" in note and "can fall below 0.05" in note
-    assert "cannot" not in report.wilcoxon_floor_note("x", {"n_paired": 10, "m_wilcoxon": 18})
-    assert "can fall below" not in report.wilcoxon_floor_note("x", {"n_paired": 10, "m_wilcoxon": 18})
+    assert "cannot" not in wilcoxon_floor_note("x", {"n_paired": 10, "m_wilcoxon": 18})
+    assert "can fall below" not in wilcoxon_floor_note("x", {"n_paired": 10, "m_wilcoxon": 18})
 
 
 # --------------------------------------------------------------------------------------------
@@ -242,7 +244,7 @@ def test_aggregate_intervals_resample_runs_not_pair_estimates(tmp_path):
     assert float(poi["CI low (95%)"]) < float(poi["Value"]) < float(poi["CI high (95%)"])
     assert poi["Strata"] == "3" and poi["Runs"] == "60"
     curves = read_csv(out / "iqm_curves.csv")
-    assert len(curves) == report.CURVE_POINTS and float(curves[-1]["h_lo"]) < float(curves[-1]["h"])
+    assert len(curves) == CURVE_POINTS and float(curves[-1]["h_lo"]) < float(curves[-1]["h"])
     prof = read_csv(out / "performance_profile.csv")
     assert float(prof[0]["base"]) == 1.0 and float(prof[-1]["h"]) == 0.0
 
@@ -269,7 +271,7 @@ def test_figures_label_readings_and_draw_na_as_na(tmp_path, monkeypatch):
 
     def keep(fig, path):
         figs[Path(path).name] = (_texts(fig), fig)
-    monkeypatch.setattr(report, "_save_fig", keep)
+    monkeypatch.setattr(figures, "_save_fig", keep)
     monkeypatch.setattr("matplotlib.pyplot.close", lambda fig=None: None)
     res = report.build(tmp_path, n_boot=NB)
     assert np.isnan(the_pair(res, "Flat")["d_steps_pct"])
