@@ -132,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--algo", default="")
+    pre.add_argument("--env", default="")
     pre.add_argument("--threads", type=int, default=1)
     known, _ = pre.parse_known_args(argv)
 
@@ -143,12 +144,15 @@ def main(argv: list[str] | None = None) -> int:
     if any(a.startswith("--explain") for a in argv):
         return explain_main(argv)
 
-    if "," in known.algo or any(a.startswith(("--seeds", "--protocol", "--report")) for a in argv):
-        from protocol import grid
+    from protocol import grid
+    if grid.is_grid_command(argv, known.algo, known.env):
         try:
             return grid.main(argv)
         except UsageError as exc:
             usage_exit(str(exc))
+        except KeyboardInterrupt:      # Ctrl-C before or after the runs (during them the grid stops itself)
+            print("run.py: interrupted; the same command continues the grid", file=sys.stderr)
+            return 130
 
     if not known.algo:
         parser = argparse.ArgumentParser(

@@ -78,7 +78,7 @@ def child(algo: str, env: str, steps: int, episodes: int) -> dict:
 def pairs(protocol: str, tasks: list[str] | None, algos: list[str] | None) -> list[tuple[str, str]]:
     """The distinct (task, algorithm) pairs of ``--protocol paper|small`` (an ablation tag runs the
     same code at the same cost, so a pair stands for all its tags)."""
-    from protocol.grid import protocol_jobs
+    from protocol.studies import protocol_jobs
     jobs, _ = protocol_jobs(protocol, (0,), (), algos or (), tasks or ())
     return list(dict.fromkeys((j.task, j.algo) for j in jobs))
 

@@ -14,6 +14,8 @@ import math
 import statistics
 from pathlib import Path
 
+from protocol.jobs import flag_values
+
 SPEEDS = Path(__file__).resolve().parent / "speeds.json"
 
 
@@ -39,7 +41,6 @@ def run_cpu_seconds(speed: dict | None, budget: int, eval_every: int, episodes: 
 def job_settings(job, task) -> tuple[int, int, int]:
     """(budget, eval_every, episodes) a grid job runs with: its flags, else the task's defaults (with
     run.py's rule that a budget shorter than ten intervals evaluates ten times)."""
-    from protocol.grid import flag_values
     flags = flag_values(job.flags)
     budget = int(flags.get("total_steps", task.budget))
     every = int(flags.get("eval_every", task.eval_every if budget >= 10 * task.eval_every else max(1, budget // 10)))

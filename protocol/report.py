@@ -102,7 +102,18 @@ def _check_arguments(runs_dir: Path, out_dir: str | Path | None, n_boot: int, fa
     out = Path(out_dir) if out_dir else runs_dir / "report"
     if out.exists() and not out.is_dir():
         _check_out(out)
+    for folder in (out.resolve(), *out.resolve().parents):
+        if _is_run_folder(folder):
+            raise UsageError(f"--report-out: {str(out)!r} is inside the run folder {str(folder)!r}, which the "
+                             "report must not write into; give a folder of its own, e.g. RUNS_DIR/report")
     return out
+
+
+def _is_run_folder(folder: Path) -> bool:
+    """A run's folder (runkeeper/runlog.py): its summary.json, or the config.json and evals.csv of a run
+    that has not ended."""
+    return (folder / "summary.json").is_file() or ((folder / "config.json").is_file()
+                                                   and (folder / "evals.csv").is_file())
 
 
 def _usable_runs(runs_dir: Path) -> tuple[list[ep.RunRecord], list[str], list[str]]:

@@ -23,7 +23,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from protocol import grid, report  # noqa: E402
+from protocol import report  # noqa: E402
+from protocol.jobs import done_status  # noqa: E402
+from protocol.studies import protocol_jobs  # noqa: E402
 
 BUNDLE = ROOT / "results" / "small"
 RUN_FILES = ("config.json", "evals.csv", "summary.json")
@@ -34,8 +36,8 @@ def finished_runs(root: Path = BUNDLE, partial: bool = False) -> list[Path]:
     of complete methods, i.e. every seed of the method finished, and every seed of its base too (a
     method compared against a half-run baseline would put a premature number in README's table)."""
     from hp_hr.variants import base_of
-    jobs, _ = grid.protocol_jobs("small", None, ())
-    done = {job: grid.done_status(job, root) == (True, "") for job in jobs}
+    jobs, _ = protocol_jobs("small", None, ())
+    done = {job: done_status(job, root) == (True, "") for job in jobs}
     complete: dict[tuple[str, str], bool] = {}
     for job, ok in done.items():
         key = (job.task, job.method)
@@ -47,7 +49,7 @@ def finished_runs(root: Path = BUNDLE, partial: bool = False) -> list[Path]:
 
 def audited_runs(folders: list[Path]) -> list[Path]:
     """Seed 0 of each primary pair's H-variant (no tag) where it kept an audit trail."""
-    pairs, _ = grid.protocol_jobs("small", None, (), columns="pairs")
+    pairs, _ = protocol_jobs("small", None, (), columns="pairs")
     wanted = {job.folder(BUNDLE) for job in pairs if job.algo.startswith("h-") and job.seed == 0}
     return [f for f in folders if f in wanted and (f / "audit.jsonl").exists()]
 

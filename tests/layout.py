@@ -15,10 +15,14 @@ import ast
 import re
 import sys
 from pathlib import Path
+from typing import Iterable
 
 ROOT = Path(__file__).resolve().parents[1]
 ALGORITHM_FILES = ("dqn", "a2c", "ppo", "sac", "rnd_ppo")
 PACKAGES = ("hp_hr", "runkeeper", "protocol", "predicates", "algorithms", "envs")
+MAX_FUNCTION_LINES = 80          # algorithms/ and hp_hr/, each algorithm's training loop apart
+TRAINING_LOOP = "train"          # the training loop's name in every algorithm file
+MAX_PROTOCOL_FILE_LINES = 600
 RUNKEEPING = re.compile(r"\bkeeper\b|\bKeeper\b|UsageError|NonFiniteError|\binspect\b|\bsummary\b|^(try|finally):|^except\b")
 
 
@@ -66,13 +70,37 @@ def classify(path: Path) -> dict[str, int]:
     return {"total": total, "algorithm": alg, "runkeeping": total - alg, "file_lines": len(src.splitlines())}
 
 
+def is_module(name: str) -> bool:
+    """Whether the dotted ``name`` is a module or package of this tree (a file or a folder)."""
+    path = ROOT.joinpath(*name.split("."))
+    return path.with_suffix(".py").is_file() or (path / "__init__.py").is_file()
+
+
 def project_imports(path: Path) -> set[str]:
-    """The modules of this project that ``path`` imports (at any depth of the file)."""
+    """The modules of this project that ``path`` imports (at any depth of the file); ``from package
+    import module`` counts as importing the package and the module."""
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
-        names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
-            [node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 else []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names
+                                     if is_module(f"{node.module}.{a.name}")]
+        else:
+            names = []
         out.update(n for n in names if n.split(".")[0] in PACKAGES or n == "run")
+    return out
+
+
+def long_functions(source: str, limit: int = MAX_FUNCTION_LINES, exempt: Iterable[str] = ()) -> list[tuple[str, int]]:
+    """(name, lines) of every function or method in ``source`` longer than ``limit`` lines (from its
+    ``def`` to its last line, docstring and comments included), except those named in ``exempt``."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.name not in exempt:
+            n = node.end_lineno - node.lineno + 1
+            if n > limit:
+                out.append((node.name, n))
     return out
 
 
@@ -126,6 +154,11 @@ def main() -> int:
     print("\npackage imports:")
     for pkg, deps in sorted(by_pkg.items()):
         print(f"  {pkg:12s} -> {', '.join(sorted(deps - {pkg})) or '(nothing of the project)'}")
+    long = [f"{path.relative_to(ROOT)}:{name} ({n} lines)" for pkg in ("algorithms", "hp_hr")
+            for path in sorted((ROOT / pkg).rglob("*.py"))
+            for name, n in long_functions(path.read_text(), exempt=(TRAINING_LOOP,) if pkg == "algorithms" else ())]
+    print(f"\nfunctions over {MAX_FUNCTION_LINES} lines in algorithms/ and hp_hr/ (training loops apart): "
+          + (", ".join(long) or "none"))
     found = cycles(graph)
     print("\nimport cycles: " + ("; ".join(" -> ".join(c) for c in found) if found else "none"))
     return 0

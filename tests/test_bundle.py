@@ -16,7 +16,7 @@ def _bundle():
 
 
 def _finish(root: Path, job) -> None:
-    from protocol.grid import flag_values
+    from protocol.jobs import flag_values
     folder = job.folder(root)
     folder.mkdir(parents=True)
     args = {"algo": job.algo, "env": job.task, "seed": job.seed, "tag": job.tag, **flag_values(job.flags)}
@@ -25,7 +25,7 @@ def _finish(root: Path, job) -> None:
 
 
 def test_only_methods_whose_seeds_and_whose_bases_seeds_all_finished_enter_the_bundle(tmp_path):
-    from protocol.grid import protocol_jobs
+    from protocol.studies import protocol_jobs
     bundle = _bundle()
     jobs, _ = protocol_jobs("small", None, ())
     by = lambda task, method: [j for j in jobs if (j.task, j.method) == (task, method)]   # noqa: E731

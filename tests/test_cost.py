@@ -2,7 +2,8 @@
 import math
 
 from protocol import cost
-from protocol.grid import Job, main as grid_main
+from protocol.jobs import Job
+from protocol.grid import main as grid_main
 
 
 def test_evaluations_count_the_first_the_intervals_and_the_last():
@@ -35,7 +36,7 @@ def test_dry_run_prints_each_run_with_its_estimate(capsys, monkeypatch):
 
 
 def test_columns_pairs_leaves_the_extra_columns_for_later():
-    from protocol.grid import protocol_jobs
+    from protocol.studies import protocol_jobs
     pairs, _ = protocol_jobs("small", (0,), (), columns="pairs")
     every, _ = protocol_jobs("small", (0,), ())
     assert {(j.task, j.method) for j in pairs} < {(j.task, j.method) for j in every}
@@ -46,7 +47,8 @@ def test_columns_pairs_leaves_the_extra_columns_for_later():
 def test_a_pair_without_a_plateau_at_the_task_budget_gets_its_own_in_the_small_protocol():
     """DoorKey-5x5's A2C pair runs 1M steps (its base learns only after ~540k), its PPO pair and
     PPO's extra columns 150k; evaluations every 5% of each budget."""
-    from protocol.grid import flag_values, protocol_jobs
+    from protocol.jobs import flag_values
+    from protocol.studies import protocol_jobs
     jobs, _ = protocol_jobs("small", (0,), (), tasks=("MiniGrid-DoorKey-5x5",))
     got = {j.method: (int(flag_values(j.flags)["total_steps"]), int(flag_values(j.flags)["eval_every"])) for j in jobs}
     assert got["a2c"] == got["h-a2c"] == (1_000_000, 50_000)
@@ -57,7 +59,8 @@ def test_sokoban_runs_two_million_steps_and_no_a2c_pair_in_the_small_protocol():
     """Sokoban-7x7: flat at -6 (no box) for PPO, A2C and H-PPO at 300k; PPO learns from ~350k and
     levels off after ~1.35M (results/diagnosis/sokoban-budget), so every Sokoban run gets 2M. A2C
     and H-A2C stay at -6 up to 2M, so that pair is left out."""
-    from protocol.grid import flag_values, protocol_jobs
+    from protocol.jobs import flag_values
+    from protocol.studies import protocol_jobs
     jobs, _ = protocol_jobs("small", (0,), (), tasks=("Sokoban-7x7",))
     got = {j.method: (int(flag_values(j.flags)["total_steps"]), int(flag_values(j.flags)["eval_every"])) for j in jobs}
     assert set(got) == {"ppo", "h-ppo", "pbrs-ppo", "h-ppo+hp-only"}
@@ -69,7 +72,8 @@ def test_dry_run_prices_the_rest_of_a_resumed_grid_from_its_finished_runs(tmp_pa
     measured rate (CPU s per step x budget) instead of speeds.json; a summary without cpu_s (older
     runs) is finished with its speeds.json estimate; the totals split finished from to-run."""
     import json
-    from protocol.grid import flag_values, protocol_jobs
+    from protocol.jobs import flag_values
+    from protocol.studies import protocol_jobs
     monkeypatch.setattr(cost, "load_speeds", lambda path=cost.SPEEDS: {
         "CartPole-v1|dqn": {"train_cpu_s_per_step": 2e-3, "eval_cpu_s_per_episode": 0.1}})
     jobs, _ = protocol_jobs("small", (0, 7, 13), (), ("dqn",), ("CartPole-v1",))
@@ -94,7 +98,7 @@ def test_dry_run_prices_the_rest_of_a_resumed_grid_from_its_finished_runs(tmp_pa
 def test_an_interrupted_run_is_priced_by_the_share_it_has_left(tmp_path, monkeypatch):
     """A folder with a checkpoint continues from it: the estimate is scaled by 1 - last evaluation's
     step / budget; without a checkpoint (or with --fresh) the run starts over and costs it all."""
-    from protocol.grid import protocol_jobs
+    from protocol.studies import protocol_jobs
     from runkeeper.checkpoint import CHECKPOINT_FILE
     monkeypatch.setattr(cost, "load_speeds", lambda path=cost.SPEEDS: {
         "CartPole-v1|dqn": {"train_cpu_s_per_step": 2e-3, "eval_cpu_s_per_episode": 0.1}})
@@ -122,7 +126,8 @@ def test_a_method_without_finished_runs_is_priced_by_the_task_s_measured_to_esti
     keeps speeds.json's estimate as it is."""
     import json
     from predicates import registry
-    from protocol.grid import flag_values, protocol_jobs
+    from protocol.jobs import flag_values
+    from protocol.studies import protocol_jobs
     speed = {"train_cpu_s_per_step": 2e-3, "eval_cpu_s_per_episode": 0.1}
     monkeypatch.setattr(cost, "load_speeds", lambda path=cost.SPEEDS: {
         "CartPole-v1|dqn": speed, "CartPole-v1|h-dqn": {**speed, "train_cpu_s_per_step": 3e-3},
@@ -143,6 +148,6 @@ def test_a_method_without_finished_runs_is_priced_by_the_task_s_measured_to_esti
     assert math.isclose(done[base][0], 6 * base_est)
     assert math.isclose(priced[h][0], 6 * h_est) and priced[h][1].startswith("speeds.json x 6.00")
     assert math.isclose(priced[sac][0], sac_est) and priced[sac][1] == ""
-    # --hours prices each job alone (grid.TimeLimit): the ratio comes from the folder, not the job list
-    from protocol.grid import TimeLimit
+    # --hours prices each job alone (runners.TimeLimit): the ratio comes from the folder, not the job list
+    from protocol.runners import TimeLimit
     assert math.isclose(TimeLimit(1.0, tmp_path).cost_s(h), 6 * h_est)

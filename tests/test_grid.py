@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from protocol import grid
+from protocol import grid, runners, studies, tuning
+from protocol import jobs as grid_jobs
 from runkeeper.cli import UsageError
 from runkeeper.seeding import PAPER_SEEDS
 
@@ -71,6 +72,14 @@ FAKE = textwrap.dedent('''
         with open(Path(a.out) / "calls.log", "a") as fh:
             fh.write(f"seed {a.seed}: {'SIGTERM' if got else 'no signal'}\\n")
         sys.exit(143)                              # unfinished: no summary.json, like run.py's checkpoint exit
+    if str(a.seed) == os.environ.get("FAKE_INT_SEED"):
+        import signal
+        signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGINT, signal.SIGTERM])
+        os.killpg(os.getpgid(0), signal.SIGINT)   # Ctrl-C in the grid's terminal: the grid and its runs
+        got = signal.sigtimedwait([signal.SIGTERM], 20)
+        with open(Path(a.out) / "calls.log", "a") as fh:
+            fh.write(f"seed {a.seed}: {'SIGTERM' if got else 'no signal'}\\n")
+        sys.exit(130)                              # unfinished: no summary.json, like run.py's checkpoint exit
     if str(a.seed) in os.environ.get("FAKE_CRASH_SEEDS", "").split(","):
         print("Traceback (most recent call last):\\nRuntimeError: fake crash on purpose", file=sys.stderr)
         sys.exit(3)
@@ -192,7 +201,7 @@ def test_an_unfinished_run_of_another_configuration_is_started_over_fresh(fake, 
     monkeypatch.setenv("FAKE_CRASH_SEEDS", "0")
     assert grid.main(args) == 1                                   # crashed: config.json, no summary.json
     monkeypatch.delenv("FAKE_CRASH_SEEDS")
-    assert grid.done_status(grid.Job("ppo", "T", 0, "", ()), out) == (False, "no summary.json")
+    assert grid_jobs.done_status(grid_jobs.Job("ppo", "T", 0, "", ()), out) == (False, "no summary.json")
     assert grid.main(args + ["--total-steps", "200"]) == 0
     assert calls(out) == ["T ppo  0 fresh=False", "T ppo  0 fresh=True"]
 
@@ -221,7 +230,7 @@ def test_a_run_finished_by_another_process_after_planning_is_skipped_not_run(fak
     assert calls(out) == ["T ppo  0 fresh=False", "T ppo  7 fresh=False (other)"]   # the grid did not run 7
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["counts"] == {"failed": 0, "finished": 1, "skipped": 1, "deferred": 0}, manifest["counts"]
-    assert grid.done_status(grid.Job("ppo", "T", 7, "", ()), out) == (True, "")
+    assert grid_jobs.done_status(grid_jobs.Job("ppo", "T", 7, "", ()), out) == (True, "")
 
 
 def test_a_failed_run_is_run_again_fresh(fake, tmp_path):
@@ -234,8 +243,8 @@ def test_a_failed_run_is_run_again_fresh(fake, tmp_path):
     summary = out / "T" / "ppo" / "seed0" / "summary.json"
     summary.write_text(json.dumps({**json.loads(summary.read_text()), "status": "failed", "reason": "disk full"}))
     (out / "T" / "ppo" / "seed7" / "summary.json").write_text("[not json")
-    job = grid.Job("ppo", "T", 0, "", ())
-    assert grid.done_status(job, out) == (False, "failed earlier (disk full)")
+    job = grid_jobs.Job("ppo", "T", 0, "", ())
+    assert grid_jobs.done_status(job, out) == (False, "failed earlier (disk full)")
     assert grid.main(args) == 0
     assert sorted(calls(out)[2:]) == ["T ppo  0 fresh=True", "T ppo  7 fresh=True"]
     assert json.loads(summary.read_text())["status"] == "finished"
@@ -282,6 +291,24 @@ def test_sigterm_to_the_grid_stops_its_runs_unfinished_and_the_same_command_cont
     assert calls(out)[-1] == "T ppo  3 fresh=False"
 
 
+def test_ctrl_c_stops_the_grid_as_sigterm_does_and_the_same_command_continues(fake, tmp_path):
+    """Ctrl-C (SIGINT to the grid's process group) while seed 6 runs: the running run is told to stop
+    with a checkpoint, the queued seed 7 never starts, the grid exits 130 without a traceback; the
+    same command then continues seed 6 (not --fresh) and runs seed 7."""
+    out, args = grid_process(fake, tmp_path, "5,6,7")
+    env = {**os.environ, "FAKE_INT_SEED": "6"}
+    stopped = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
+                             start_new_session=True)         # its own process group, as a terminal gives it
+    assert stopped.returncode == 128 + 2, stopped.stdout + stopped.stderr
+    assert "Traceback" not in stopped.stderr
+    assert calls(out) == ["T ppo  5 fresh=False", "T ppo  6 fresh=False", "seed 6: SIGTERM"]
+    assert not (out / "T" / "ppo" / "seed7").exists()
+    env.pop("FAKE_INT_SEED")
+    again = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and "1 already finished, 2 to run" in again.stdout
+    assert sorted(calls(out)[3:]) == ["T ppo  6 fresh=False", "T ppo  7 fresh=False"]
+
+
 def test_a_grid_being_stopped_starts_no_further_run(tmp_path, monkeypatch):
     """SIGTERM to a grid stops its running runs; a worker thread freed by one of them must not start
     the next queued run (it did: that run outlived the grid, orphaned). The handler sets the flag
@@ -295,25 +322,25 @@ def test_a_grid_being_stopped_starts_no_further_run(tmp_path, monkeypatch):
     def no_exit(code):
         raise Exited(code)
 
-    monkeypatch.setattr(grid, "_STOPPING", threading.Event())
-    monkeypatch.setattr(grid.os, "_exit", no_exit)
+    monkeypatch.setattr(runners, "_STOPPING", threading.Event())
+    monkeypatch.setattr(runners.os, "_exit", no_exit)
     with pytest.raises(Exited):
-        grid._pass_signal_on(signal.SIGTERM, None)
+        runners._pass_signal_on(signal.SIGTERM, None)
     marker = tmp_path / "started"
-    rc, _, err, _ = grid.execute_command([sys.executable, "-c", f"open({str(marker)!r}, 'w').close()"], str(tmp_path))
-    assert rc == grid.STOPPED_RC and "not started" in err
+    rc, _, err, _ = runners.execute_command([sys.executable, "-c", f"open({str(marker)!r}, 'w').close()"], str(tmp_path))
+    assert rc == runners.STOPPED_RC and "not started" in err
     assert not marker.exists()
 
 
 def test_the_old_flag_name_lr_counts_as_learning_rate(tmp_path):
-    assert grid.flag_values(["--lr", "1e-3", "--no-autotune"]) == {"learning_rate": "1e-3", "autotune": False}
-    job = grid.Job("sac", "Pendulum-v1", 0, "", ("--learning-rate", "0.001"))
+    assert grid_jobs.flag_values(["--lr", "1e-3", "--no-autotune"]) == {"learning_rate": "1e-3", "autotune": False}
+    job = grid_jobs.Job("sac", "Pendulum-v1", 0, "", ("--learning-rate", "0.001"))
     folder = job.folder(tmp_path)
     folder.mkdir(parents=True)
     (folder / "summary.json").write_text(json.dumps({"status": "finished"}))
     old = {"algo": "sac", "env": "Pendulum-v1", "seed": 0, "tag": "", "lr": 0.001}       # before the rename
     (folder / "config.json").write_text(json.dumps({"args": old}))
-    assert grid.done_status(job, tmp_path) == (True, "")
+    assert grid_jobs.done_status(job, tmp_path) == (True, "")
 
 
 def test_a_misspelt_algorithm_or_a_negative_seed_stops_the_grid_before_it_starts(tmp_path):
@@ -338,18 +365,18 @@ def test_crashing_run_is_reported_and_others_finish(fake, tmp_path, monkeypatch,
 
 
 def test_flag_values_and_same():
-    v = grid.flag_values(["--total-steps", "100", "--no-early-stop", "--beta0=0.25", "--eta", "-1", "--early-x"])
+    v = grid_jobs.flag_values(["--total-steps", "100", "--no-early-stop", "--beta0=0.25", "--eta", "-1", "--early-x"])
     assert v == {"total_steps": "100", "early_stop": False, "beta0": "0.25", "eta": "-1", "early_x": True}
-    assert grid._same("100", 100) and grid._same("0.25", 0.25) and not grid._same(False, 0)
-    assert grid._same("cpu", "cpu") and not grid._same("1e-4", 0.001)
+    assert grid_jobs._same("100", 100) and grid_jobs._same("0.25", 0.25) and not grid_jobs._same(False, 0)
+    assert grid_jobs._same("cpu", "cpu") and not grid_jobs._same("1e-4", 0.001)
 
 
 def test_ablation_and_seed_expansion():
-    assert grid.parse_seeds("paper") == tuple(PAPER_SEEDS)
-    assert grid.parse_seeds("0,7") == (0, 7)
+    assert grid_jobs.parse_seeds("paper") == tuple(PAPER_SEEDS)
+    assert grid_jobs.parse_seeds("0,7") == (0, 7)
     with pytest.raises(UsageError, match="--seeds"):
-        grid.parse_seeds("a,b")
-    jobs = grid.expand(["ppo", "h-ppo"], ["T"], [0], ("--total-steps", "10"),
+        grid_jobs.parse_seeds("a,b")
+    jobs = studies.expand(["ppo", "h-ppo"], ["T"], [0], ("--total-steps", "10"),
                        ["hp-only", "hr-only", "none", "beta-grid", "lambda-grid", "drops", "stress"])
     tags = {j.method: j.flags for j in jobs}
     assert tags["h-ppo+hp-only"][-2:] == ("--lam", "0")
@@ -377,13 +404,78 @@ def test_bad_grid_input():
             grid.main(["--algo", "ppo,h-ppo", "--env", "T", "--hours", hours])
 
 
+def run_py_main(argv):
+    """run.py's main in this process: its return code, or the code it exits with."""
+    spec = importlib.util.spec_from_file_location("run_py", REPO / "run.py")
+    run_py = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_py)
+    try:
+        return run_py.main(argv)
+    except SystemExit as exc:
+        return exc.code
+
+
+@pytest.mark.parametrize("flag,value", [("--algo", "ppo,"), ("--algo", "ppo,,h-ppo"), ("--env", "T,"),
+                                        ("--ablation", "hp-only,")])
+def test_an_empty_name_in_a_list_is_refused_before_anything_runs(fake, tmp_path, flag, value):
+    argv = {"--algo": "ppo,h-ppo", "--env": "T", flag: value}
+    with pytest.raises(UsageError, match=flag):
+        grid.main([*(x for kv in argv.items() for x in kv), "--out", str(tmp_path / "runs"), "--entry", str(fake)])
+    assert not (tmp_path / "runs").exists()
+    assert run_py_main(["--algo", "ppo,", "--env", "CartPole-v1", "--out", str(tmp_path / "runs")]) == 2
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_grid_only_flag_makes_a_grid_of_one_algorithm(tmp_path, capsys):
+    """--ablation or --dry-run with one algorithm and no --seeds is a grid (it was refused as an
+    unrecognized argument of the single run); so is --env with several tasks."""
+    out = str(tmp_path / "runs")
+    assert run_py_main(["--algo", "h-ppo", "--env", "CartPole-v1", "--ablation", "beta-grid", "--dry-run",
+                        "--out", out]) == 0
+    assert capsys.readouterr().out.count("--algo h-ppo --env CartPole-v1") == 1 + 4     # the run and its 4 betas
+    assert run_py_main(["--algo", "ppo", "--env", "CartPole-v1", "--dry-run", "--out", out]) == 0
+    assert capsys.readouterr().out.count("--algo ppo --env CartPole-v1 --seed 0") == 1
+    assert run_py_main(["--algo", "ppo", "--env", "CartPole-v1,MiniGrid-DoorKey-5x5", "--dry-run", "--out", out]) == 0
+    assert capsys.readouterr().out.count("--algo ppo --env ") == 2
+    assert not (tmp_path / "runs").exists()
+
+
+def test_an_unknown_task_in_a_list_is_named_alone(tmp_path, capsys):
+    assert run_py_main(["--algo", "ppo", "--env", "CartPole-v1,NoSuchTask", "--out", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert "'NoSuchTask'" in err and "CartPole-v1,NoSuchTask" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("extra", [["--algo", "ppo"], ["--env", "T"], ["--dry-run"], ["--seeds", "0,7"],
+                                   ["--total-steps", "100"]])
+def test_the_report_refuses_the_grid_flags_it_would_ignore(tmp_path, extra):
+    from test_endpoints import write_run
+    out = tmp_path / "runs"
+    for algo in ("ppo", "h-ppo"):                           # runs to report on
+        write_run(out, "T", algo, 0, [0, 50, 100], [0.0, 0.5, 1.0])
+    with pytest.raises(UsageError, match=extra[0]):
+        grid.main(["--report", str(out), "--report-out", str(tmp_path / "report"), *extra])
+    assert not (tmp_path / "report").exists()
+
+
+def test_local_workers_are_bounded_by_the_cores_and_ray_is_not(fake, tmp_path):
+    many = str(grid.MAX_WORKERS_PER_CORE * (os.cpu_count() or 1) + 1)
+    args = ["--algo", "ppo", "--env", "T", "--out", str(tmp_path / "runs"), "--entry", str(fake), "--workers", many]
+    with pytest.raises(UsageError, match="--workers"):
+        grid.main(args)
+    assert not (tmp_path / "runs").exists()
+    assert grid.main(["--algo", "ppo", "--env", "CartPole-v1", "--out", str(tmp_path / "runs"), "--workers", many,
+                      "--backend", "ray", "--dry-run"]) == 0
+
+
 def test_hours_starts_only_the_runs_that_end_in_time_and_the_same_command_starts_the_rest(fake, tmp_path,
                                                                                          monkeypatch, capsys):
     """--hours: a run whose estimate would end after the limit is not started but deferred (exit 0,
     counted in the manifest); the same command without the limit, or a later grid, runs just those."""
     out = tmp_path / "runs"
     out.mkdir()
-    monkeypatch.setattr(grid.TimeLimit, "cost_s", lambda self, job: 1e7 if job.seed == 7 else 1.0)
+    monkeypatch.setattr(runners.TimeLimit, "cost_s", lambda self, job: 1e7 if job.seed == 7 else 1.0)
     assert grid_main(fake, out, "--hours", "1") == 0
     assert {c.split()[2] for c in calls(out)} == {"0", "13"} and len(calls(out)) == 8
     manifest = json.loads((out / "manifest.json").read_text())
@@ -400,20 +492,21 @@ def test_the_time_limit_prices_each_run_when_it_would_start(tmp_path, monkeypatc
     the end); one nothing prices starts; the estimate takes runs that finished since the grid began."""
     import math
     from protocol import cost
-    from protocol.grid import flag_values, protocol_jobs
+    from protocol.jobs import flag_values
+    from protocol.studies import protocol_jobs
     jobs, _ = protocol_jobs("small", (0, 7, 13), (), ("dqn",), ("CartPole-v1",))
     now = [0.0]
-    limit = grid.TimeLimit(1.0, tmp_path, clock=lambda: now[0])
+    limit = runners.TimeLimit(1.0, tmp_path, clock=lambda: now[0])
     costs = {0: 3000.0, 7: 3000.0, 13: 500.0}
     monkeypatch.setattr(limit, "cost_s", lambda job: costs.get(job.seed, math.nan))
     assert limit.fits(jobs[0])
     now[0] = 3000.0
     assert not limit.fits(jobs[1]) and limit.fits(jobs[2])          # 3000 + 500 <= 3600
-    assert limit.fits(grid.Job("dqn", "CartPole-v1", 21, flags=jobs[0].flags))   # unpriced: starts
+    assert limit.fits(grid_jobs.Job("dqn", "CartPole-v1", 21, flags=jobs[0].flags))   # unpriced: starts
     monkeypatch.undo()
     monkeypatch.setattr(cost, "load_speeds", lambda path=cost.SPEEDS: {
         "CartPole-v1|dqn": {"train_cpu_s_per_step": 2e-3, "eval_cpu_s_per_episode": 0.1}})
-    fresh = grid.TimeLimit(1.0, tmp_path)
+    fresh = runners.TimeLimit(1.0, tmp_path)
     assert math.isclose(fresh.cost_s(jobs[1]), 50_000 * 2e-3 + 21 * 10 * 0.1)   # by speeds.json
     folder = jobs[0].folder(tmp_path)                 # seed 0 finishes meanwhile, at 720 CPU s
     folder.mkdir(parents=True)
@@ -421,14 +514,14 @@ def test_the_time_limit_prices_each_run_when_it_would_start(tmp_path, monkeypatc
     (folder / "config.json").write_text(json.dumps({"args": args}))
     (folder / "summary.json").write_text(json.dumps({"status": "finished", "budget_used": 50_000, "cpu_s": 720.0}))
     assert math.isclose(fresh.cost_s(jobs[1]), 720.0)
-    alone = grid.TimeLimit(1.0, tmp_path)                  # priced alone: seed 0's finished run gives the rate
+    alone = runners.TimeLimit(1.0, tmp_path)                  # priced alone: seed 0's finished run gives the rate
     assert math.isclose(alone.cost_s(jobs[1]), 720.0)
-    assert math.isnan(grid.TimeLimit(1.0, tmp_path).cost_s(grid.Job("ppo", "NoSuchTask", 0)))
+    assert math.isnan(runners.TimeLimit(1.0, tmp_path).cost_s(grid_jobs.Job("ppo", "NoSuchTask", 0)))
 
 
 def test_paper_protocol_expansion(capsys):
     from predicates import registry
-    jobs, _ = grid.protocol_jobs("paper", None, ())
+    jobs, _ = studies.protocol_jobs("paper", None, ())
     tasks = registry.paper_task_names()
     assert {j.task for j in jobs} == set(tasks)
     assert {j.seed for j in jobs} == set(PAPER_SEEDS)
@@ -447,8 +540,8 @@ def test_paper_protocol_expansion(capsys):
 
 
 def test_quick_protocol_expansion():
-    jobs, notes = grid.protocol_jobs("quick", None, ())
-    assert {j.seed for j in jobs} == set(grid.QUICK_SEEDS)
+    jobs, notes = studies.protocol_jobs("quick", None, ())
+    assert {j.seed for j in jobs} == set(studies.QUICK_SEEDS)
     assert all("--total-steps" in j.flags and "--no-early-stop" in j.flags for j in jobs)
     assert {"ppo", "h-ppo"} <= {j.algo for j in jobs if j.task == "CartPole-v1"}
 
@@ -462,7 +555,7 @@ def test_ray_backend_missing_gives_the_pip_line(fake, tmp_path, monkeypatch):
 
 
 def test_ray_backend_runs_two_tiny_runs(fake, tmp_path):
-    pytest.importorskip("ray", reason="ray is not installed (pip install " + grid.RAY_PIN + ")")
+    pytest.importorskip("ray", reason="ray is not installed (pip install " + runners.RAY_PIN + ")")
     out = tmp_path / "runs"
     out.mkdir()
     assert grid.main(["--algo", "ppo,h-ppo", "--env", "T", "--seeds", "0", "--out", str(out), "--entry", str(fake),
@@ -473,7 +566,9 @@ def test_ray_backend_runs_two_tiny_runs(fake, tmp_path):
 def test_ray_backend_skips_a_run_another_process_finished_meanwhile(fake, tmp_path, monkeypatch):
     """As the local pool: a Ray task whose run was finished by someone else since the grid planned
     it does not launch it again (whatever order Ray runs the two tasks in)."""
-    pytest.importorskip("ray", reason="ray is not installed (pip install " + grid.RAY_PIN + ")")
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install " + runners.RAY_PIN + ")")
+    if ray.is_initialized():         # started by an earlier test with more CPUs: the two tasks would race
+        ray.shutdown()
     out = tmp_path / "runs"
     out.mkdir()
     monkeypatch.setenv("FAKE_ALSO_SEED", "7")
@@ -491,16 +586,16 @@ def test_tuning_selects_by_median_steps_reduction(fake, tmp_path):
                       "--workers", "2", "--total-steps", "100", "--tune-base", "beta0=0;lam=0"]) == 0
     rec = json.loads((out / "tune" / "tuning.json").read_text())
     (choice,) = rec["choices"]
-    assert choice["seeds"] == list(grid.TUNE_SEEDS) and not set(grid.TUNE_SEEDS) & set(PAPER_SEEDS)
+    assert choice["seeds"] == list(tuning.TUNE_SEEDS) and not set(tuning.TUNE_SEEDS) & set(PAPER_SEEDS)
     assert len(choice["candidates"]) == 16
     best = max(c["reduction_pct"] for c in choice["candidates"])
     assert choice["chosen"]["reduction_pct"] == best > 0
     # the baseline's own knobs went through the same seeds and budget; its defaults were a candidate
     (base,) = rec["baseline_choices"]
     assert base["algo"] == "ppo" and [c["candidate"] for c in base["candidates"]] == ["ppo", "ppo+tune-beta00-lam0"]
-    assert base["seeds"] == list(grid.TUNE_SEEDS)
+    assert base["seeds"] == list(tuning.TUNE_SEEDS)
     with pytest.raises(UsageError, match="--tune-base"):
-        grid.parse_knobs("lr")
+        tuning.parse_knobs("lr")
 
 
 def test_real_tiny_grid_through_run_py(tmp_path):

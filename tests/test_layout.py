@@ -47,3 +47,27 @@ def test_each_algorithm_file_is_mostly_the_algorithm(name):
 def test_the_cycle_finder_finds_a_cycle():
     assert layout.cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}}) != []
     assert layout.cycles({"a": {"b"}, "b": set()}) == []
+
+
+@pytest.mark.parametrize("path", sorted(p.relative_to(HERE.parent).as_posix() for pkg in ("algorithms", "hp_hr")
+                                        for p in (HERE.parent / pkg).rglob("*.py")))
+def test_no_function_in_the_method_or_the_algorithms_is_over_80_lines_but_the_training_loop(path):
+    exempt = (layout.TRAINING_LOOP,) if path.startswith("algorithms/") else ()
+    assert layout.long_functions((HERE.parent / path).read_text(), exempt=exempt) == []
+
+
+@pytest.mark.parametrize("path", sorted(p.name for p in (HERE.parent / "protocol").glob("*.py")))
+def test_no_protocol_file_is_over_600_lines(path):
+    assert len((HERE.parent / "protocol" / path).read_text().splitlines()) <= layout.MAX_PROTOCOL_FILE_LINES
+
+
+def test_the_length_check_finds_a_long_function():
+    body = "def f():\n" + "    x = 1\n" * 80 + "\n\ndef train():\n" + "    x = 1\n" * 90
+    assert layout.long_functions(body) == [("f", 81), ("train", 91)]
+    assert layout.long_functions(body, exempt=("train",)) == [("f", 81)]
+
+
+def test_from_package_import_module_is_an_import_of_the_module(tmp_path):
+    path = tmp_path / "m.py"
+    path.write_text("def f():\n    from protocol import cost, grid\n    from protocol.grid import main\n")
+    assert layout.project_imports(path) == {"protocol", "protocol.cost", "protocol.grid"}

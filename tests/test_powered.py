@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from protocol import grid
+from protocol import studies
 from runkeeper.seeding import PAPER_SEEDS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -46,21 +46,21 @@ def test_seeds_needed_is_the_least_n_with_the_power():
 def test_grid_runs_the_plans_numbers():
     plan = _plan_module()
     rows = plan.plan()
-    assert [r["task"] for r in rows] == list(grid.POWERED_TASKS)
+    assert [r["task"] for r in rows] == list(studies.POWERED_TASKS)
     for r in rows:
-        pair, n = grid.POWERED_TASKS[r["task"]]
+        pair, n = studies.POWERED_TASKS[r["task"]]
         assert "→".join(pair) == r["pair"] and n == r["n"]
-        assert r["seeds"] == (grid.POWERED_SEED_START, grid.POWERED_SEED_START + n - 1)
-    jobs, _ = grid.protocol_jobs("powered", None, ())
+        assert r["seeds"] == (studies.POWERED_SEED_START, studies.POWERED_SEED_START + n - 1)
+    jobs, _ = studies.protocol_jobs("powered", None, ())
     assert len(jobs) == 2 * sum(r["n"] for r in rows)
     assert not {j.seed for j in jobs} & set(PAPER_SEEDS)
     for r in rows:          # the small study's flags: its budget, 21 evaluations, no early stop
         flags = {j.flags for j in jobs if j.task == r["task"]}
-        assert flags == {grid.small_flags(r["task"], r["pair"].split("→")[0])}
+        assert flags == {studies.small_flags(r["task"], r["pair"].split("→")[0])}
         assert f"--total-steps {r['budget']}" in " ".join(flags.pop())
     # seed by seed: at any cut of the list the two arms differ by at most one run
     for k in range(len(jobs)):
-        for task, (pair, _) in grid.POWERED_TASKS.items():
+        for task, (pair, _) in studies.POWERED_TASKS.items():
             counts = [sum(1 for j in jobs[:k] if j.task == task and j.algo == a) for a in pair]
             assert abs(counts[0] - counts[1]) <= 1
 

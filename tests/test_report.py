@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from protocol import report, tables
-from protocol.grid import STRENGTH_GRID
+from protocol.studies import STRENGTH_GRID
 from runkeeper.cli import UsageError
 
 from test_endpoints import write_run
@@ -182,3 +182,18 @@ def test_a_measured_pair_is_put_beside_the_paper_figure_for_the_same_pair_or_its
     assert deltas == (35.7, 2.1, 66.5) and "Sokoban-10x10" in what and "larger task" in what
     assert paper_figure("Pendulum-v1", "SAC→H-SAC", "classic")[1] == tuple(v[0] for v in AGGREGATE.values())
     assert paper_figure("Acrobot-v1", "PPO→H-PPO", "box2d")[1] == DOMAINS["box2d"]
+
+
+def test_the_report_refuses_to_write_into_a_run_folder(tmp_path):
+    """--report-out inside a run's folder (finished, or one whose config.json and evals.csv say it runs)."""
+    for algo in ("ppo", "h-ppo"):
+        write_run(tmp_path, "CartPole-v1", algo, 0, STEPS, curve(10, 400, 2, 0))
+    run = tmp_path / "CartPole-v1" / "ppo" / "seed0"
+    before = sorted(p.name for p in run.iterdir())
+    for target in (run, run / "report"):
+        with pytest.raises(UsageError, match="--report-out"):
+            report.build(tmp_path, target, n_boot=200, figures=False)
+    (run / "summary.json").unlink()                      # a run that has not ended yet
+    with pytest.raises(UsageError, match="--report-out"):
+        report.build(tmp_path, run / "report", n_boot=200, figures=False)
+    assert sorted(p.name for p in run.iterdir()) == [n for n in before if n != "summary.json"]

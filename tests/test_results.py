@@ -14,6 +14,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))                      # python tests/test_results.py --write
 
 from protocol import grid, report  # noqa: E402
+from protocol.jobs import done_status  # noqa: E402
+from protocol.studies import protocol_jobs  # noqa: E402
 BUNDLE = ROOT / "results" / "small"
 TABLES = ("table2_aggregate.csv", "table3_domains.csv", "table_tests.csv", "table_ablation.csv", "per_run.csv",
           "table_vs_paper.csv")
@@ -58,7 +60,7 @@ def test_the_report_rebuilt_from_the_committed_runs_gives_the_committed_tables(t
 
 
 def test_every_committed_run_is_a_finished_run_of_the_small_protocol():
-    jobs, _ = grid.protocol_jobs("small", None, ())
+    jobs, _ = protocol_jobs("small", None, ())
     expected = {job.folder(BUNDLE): job for job in jobs}
     listed = _git("ls-files", "--", "results/small")
     if listed is None:                             # not a git checkout: every folder there
@@ -73,7 +75,7 @@ def test_every_committed_run_is_a_finished_run_of_the_small_protocol():
         if summary.exists():                      # an unfinished run may sit there while the study goes on
             status = json.loads(summary.read_text()).get("status")
             if status == "finished":
-                assert grid.done_status(job, BUNDLE) == (True, ""), folder
+                assert done_status(job, BUNDLE) == (True, ""), folder
             assert (folder / "evals.csv").exists()
 
 
