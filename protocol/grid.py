@@ -196,9 +196,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise UsageError("the grid is empty after leaving out unavailable combinations")
     if ns.dry_run:                                   # the commands, each with its estimated CPU cost
         from protocol import cost
-        known = _registry().all_tasks()
-        for line in cost.dry_run_lines(jobs, {t: known[t] for t in {j.task for j in jobs}}, ns.out, ns.entry,
-                                       lambda j: done_status(j, ns.out)[0]):
+        registry, known = _registry(), {}
+        for t in dict.fromkeys(j.task for j in jobs):
+            try:                                     # a gymnasium id too, not only the registered tasks
+                known[t] = registry.get_task(t)
+            except Exception:                        # a stand-in --entry's own task: not priced
+                pass
+        for line in cost.dry_run_lines(jobs, known, ns.out, ns.entry, lambda j: done_status(j, ns.out)[0]):
             print(line)
         return 0
     info = {"protocol": ns.protocol or "custom", "seeds": sorted({j.seed for j in jobs}),

@@ -437,6 +437,8 @@ def test_a_grid_only_flag_makes_a_grid_of_one_algorithm(tmp_path, capsys):
     assert capsys.readouterr().out.count("--algo ppo --env CartPole-v1 --seed 0") == 1
     assert run_py_main(["--algo", "ppo", "--env", "CartPole-v1,MiniGrid-DoorKey-5x5", "--dry-run", "--out", out]) == 0
     assert capsys.readouterr().out.count("--algo ppo --env ") == 2
+    assert run_py_main(["--algo", "ppo", "--env", "Acrobot-v1", "--dry-run", "--out", out]) == 0   # a gymnasium id
+    assert capsys.readouterr().out.count("--algo ppo --env Acrobot-v1") == 1
     assert not (tmp_path / "runs").exists()
 
 
