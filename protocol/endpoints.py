@@ -329,6 +329,13 @@ def stability(final_scores: Iterable[float], eps: float = 1e-8) -> float:
     return float(np.std(x, ddof=1) / abs(x.mean()))
 
 
+def cpu_capability(config: dict) -> str:
+    """The vector instructions of the CPU a run ran on (config.json's machine.cpu_capability), or
+    'not recorded' for a run made before config.json held it."""
+    machine = config.get("machine") if isinstance(config.get("machine"), dict) else {}
+    return str(machine.get("cpu_capability") or "not recorded")
+
+
 def run_endpoints(run: RunRecord, thr: Threshold | None) -> dict:
     """The per-run endpoints (one row of per_run.csv)."""
     if thr is None:
@@ -343,6 +350,7 @@ def run_endpoints(run: RunRecord, thr: Threshold | None) -> dict:
             "early_stopped": run.early_stopped,
             "evaluations": len(run.steps), "wall_s": float(run.summary.get("wall_s", float("nan"))),
             "cpu_s": float(run.summary.get("cpu_s") if run.summary.get("cpu_s") is not None else float("nan")),
+            "cpu_kind": cpu_capability(run.config),
             "status": run.summary.get("status", ""),
             # <task>/<method>/seed<k> inside the runs folder, however that folder was spelled
             "path": "/".join(Path(run.path).parts[-3:])}

@@ -69,7 +69,7 @@ from typing import Sequence
 
 from protocol import endpoints as ep
 from protocol import stats as st
-from protocol import tables
+from protocol import tables, verdicts
 from protocol.comparisons import adjust, assign_families, choose_primary, compare_all, parent_of
 from protocol.figures import make_figures
 from protocol.tables import DETAIL_COLS, PER_RUN_COLS, Writer, _families_text
@@ -209,6 +209,7 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
     tables.domain_tables(w, pairs, fam_info)
     tables.secondary_tables(w, comps, fam_info)
     tables.tests_table(w, comps, fam_info)
+    verdicts.table(w, pairs, per_run, n_boot)
     tables.ablation_matrix(w, comps, pairs, groups)
     tables.robustness_table(w, comps, fam_info)
     aggregates, more_notes = tables.robust_tables(w, pairs, thresholds, by_group, groups, n_boot)

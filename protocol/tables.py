@@ -122,9 +122,9 @@ DETAIL_COLS = ["family", "holm_m", "primary", "kind", "task", "paper_task", "dom
                "paired_diff_final_lo", "paired_diff_final_hi", "p_improve_final",
                "base_stab", "h_stab", "d_stab_pct", "d_stab_lo", "d_stab_hi", "p_perm_stab", "holm_p_stab",
                "return_range", "small_scale", "notes"]
-PER_RUN_COLS = ["task", "domain", "method", "algo", "tag", "seed", "steps_to_80", "crossed", "threshold",
-                "final_score", "budget", "budget_used", "early_stopped", "evaluations", "wall_s", "cpu_s", "gpu_hours",
-                "status", "path"]
+PER_RUN_COLS = ["task", "domain", "method", "algo", "tag", "seed", "steps_to_80", "crossed", "steps_first_eval",
+                "threshold", "final_score", "budget", "budget_used", "early_stopped", "evaluations", "wall_s", "cpu_s",
+                "gpu_hours", "cpu_kind", "status", "path"]
 TESTS_HEAD = ["Family", "Task", "Pair", "n base", "n H", "n paired", "p Welch steps", "adj p steps",
               "p Wilcoxon steps", "adj p Wilcoxon steps", "p Welch final", "adj p final", "p Wilcoxon final",
               "adj p Wilcoxon final", "p perm stab", "adj p stab"]

@@ -120,14 +120,73 @@ COLS = ["task", "pair", "family", "holm_m", "n_base", "n_h", "alpha",
         "detectable_final_pct", "power_final_at_paper"]
 
 
-def rows(comparisons: Iterable[dict], per_run: Sequence[dict], paper_of, n_boot: int = st.N_BOOT) -> list[dict]:
-    """One verdict row per pair comparison (ablations and extra columns included, as in the report).
+NOT_RECORDED = "not recorded"
 
-    ``per_run`` are the report's per-run rows (with ``steps_first_eval``); ``paper_of(c)`` gives the
-    paper's (Δsteps%, Δfinal%) for comparison ``c``."""
+
+def cpu_kinds(base_kinds: Sequence[str], h_kinds: Sequence[str]) -> str:
+    """Which kind of CPU the two arms ran on: one kind, 'base X; H Y' when they differ, or 'not
+    recorded' where a run predates the field (config.json's machine.cpu_capability)."""
+    kb, kh = sorted(set(base_kinds)), sorted(set(h_kinds))
+    if NOT_RECORDED in kb + kh:
+        return NOT_RECORDED if {NOT_RECORDED} >= set(kb + kh) else "partly " + NOT_RECORDED
+    if kb == kh:
+        return ", ".join(kb)
+    return f"base {', '.join(kb)}; H {', '.join(kh)}"
+
+
+def rows(comparisons: Iterable[dict], per_run: Sequence[dict], paper_of, n_boot: int = st.N_BOOT) -> list[dict]:
+    """One verdict row per pair comparison.
+
+    ``per_run`` are the report's per-run rows (with ``steps_first_eval`` and ``cpu_kind``);
+    ``paper_of(c)`` gives the paper's (Δsteps%, Δfinal%) for comparison ``c``."""
     out = []
     for c in comparisons:
-        first = {m: [r["steps_first_eval"] for r in per_run if r["task"] == c["task"] and r["method"] == m
-                     and math.isfinite(r["steps_first_eval"])] for m in (c["base"], c["method"])}
-        out.append(pair_row(c, first[c["base"]], first[c["method"]], paper_of(c), n_boot))
+        arm = {m: [r for r in per_run if r["task"] == c["task"] and r["method"] == m] for m in (c["base"], c["method"])}
+        first = {m: [r["steps_first_eval"] for r in rs if math.isfinite(r["steps_first_eval"])] for m, rs in arm.items()}
+        row = pair_row(c, first[c["base"]], first[c["method"]], paper_of(c), n_boot)
+        row["cpu"] = cpu_kinds([r["cpu_kind"] for r in arm[c["base"]]], [r["cpu_kind"] for r in arm[c["method"]]])
+        out.append(row)
     return out
+
+
+def _f(v: float, d: int = 1) -> str:
+    return "n/a" if not math.isfinite(v) else f"{v:.{d}f}"
+
+
+def _ci(r: dict, key: str) -> str:
+    return f"{_f(r[f'd_{key}_pct'])} [{_f(r[f'd_{key}_lo'])}, {_f(r[f'd_{key}_hi'])}]"
+
+
+MD_HEAD = ["Task", "Pair", "n", "ΔSteps80 % [95% CI]", "adj p", "paper", "verdict", "detectable %",
+           "power at paper", "first evaluation: Δ % [95% CI]", "verdict ", "ΔFinal % [95% CI]", "adj p ", "paper ",
+           "verdict  ", "detectable % ", "power at paper ", "CPU"]
+
+
+def markdown_row(r: dict) -> dict:
+    return dict(zip(MD_HEAD, [
+        r["task"], r["pair"], f"{r['n_base']}/{r['n_h']}", _ci(r, "steps"), _f(r["holm_p_steps"], 3),
+        _f(r["paper_steps_pct"]), r["verdict_steps"], _f(r["detectable_steps_pct"]), _f(r["power_steps_at_paper"], 2),
+        _ci(r, "first"), r["verdict_first"], _ci(r, "final"), _f(r["holm_p_final"], 3), _f(r["paper_final_pct"]),
+        r["verdict_final"], _f(r["detectable_final_pct"]), _f(r["power_final_at_paper"], 2), r["cpu"]]))
+
+
+CAPTION = ("What each pair can say about the paper. Verdict: shown = the 95% CI excludes 0 and the Holm-adjusted "
+           "p < 0.05; consistent with = the paper's figure (its pair, its larger task, or its domain or overall "
+           "median, as in table_vs_paper) lies inside the CI; refuted = outside it, at this budget. Detectable: "
+           "the smallest change, in % of the base mean, that the Welch test at the family's 0.05/m detects with "
+           "80% power given these seeds and spreads; power at paper: that test's power against the paper's "
+           "figure. First evaluation: steps-to-80% read at the first evaluation at or above the mark, without "
+           "interpolation (its verdict from the CI alone). CPU: the vector instructions of the runs' CPUs, "
+           "'not recorded' for runs made before config.json held them (protocol/verdicts.py)")
+
+
+def table(w, pairs: Sequence[dict], per_run: Sequence[dict], n_boot: int = st.N_BOOT) -> None:
+    """``table_verdicts.csv`` / ``.md`` in the report folder (``w``, protocol/tables.py's Writer)."""
+    from protocol.paper_numbers import paper_figure
+
+    def paper_of(c):
+        deltas = paper_figure(c["task"], c["pair"], c["domain"])[1]
+        return deltas[0], deltas[1]
+
+    out = rows(sorted(pairs, key=lambda c: (c["task"], c["pair"])), per_run, paper_of, n_boot)
+    w.table("table_verdicts", [{**r, **markdown_row(r)} for r in out], COLS + ["cpu"], CAPTION, md_cols=MD_HEAD)

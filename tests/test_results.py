@@ -120,14 +120,16 @@ def test_every_committed_run_comes_from_code_that_computes_the_golden_numbers():
         assert _git("cat-file", "-e", commit + "^{commit}") is not None, f"{cfg}: commit {commit!r} is unknown"
         mine = [c for c in cases if c.startswith(algo + "-")]
         assert mine, f"no golden run pins {algo}"
+        verified = 0                     # a case recorded after the run's commit cannot speak for it
         for case in mine:
             for name in ("evals.csv", "train.csv"):
                 old = _git("show", f"{commit}:tests/golden/{case}/{name}")
                 if old is None:
-                    assert commit in BEFORE_GOLDEN, f"{cfg}: {commit[:7]} predates the golden runs and is not verified"
                     continue
                 now = (ROOT / "tests" / "golden" / case / name).read_text()
                 assert _same_numbers(old, now), f"{cfg}: {algo}'s numbers ({case}/{name}) changed after {commit[:7]}; rerun it"
+                verified += 1
+        assert verified or commit in BEFORE_GOLDEN, f"{cfg}: {commit[:7]} predates the golden runs and is not verified"
         checked.add((commit, algo))
 
 

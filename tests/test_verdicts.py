@@ -86,3 +86,32 @@ def test_pair_row_figures():
     assert r["d_first_pct"] == pytest.approx((med_b - med_h) / med_b * 100)
     assert r["d_first_lo"] < r["d_first_pct"] < r["d_first_hi"]
     assert r["alpha"] == pytest.approx(0.05 / 3)
+
+
+def test_cpu_kinds_say_when_arms_differ_or_were_not_recorded():
+    assert vd.cpu_kinds(["AVX2", "AVX2"], ["AVX2"]) == "AVX2"
+    assert vd.cpu_kinds(["AVX2"], ["AVX512"]) == "base AVX2; H AVX512"
+    assert vd.cpu_kinds(["not recorded"], ["not recorded"]) == "not recorded"
+    assert vd.cpu_kinds(["AVX2", "not recorded"], ["AVX2"]) == "partly not recorded"
+    assert ep.cpu_capability({}) == "not recorded"
+    assert ep.cpu_capability({"machine": {"cpu_capability": "AVX512"}}) == "AVX512"
+
+
+def test_the_small_studys_verdicts_follow_from_its_comparisons():
+    """results/small/report: each verdict row's words and power from comparisons.csv's numbers."""
+    import csv
+    from pathlib import Path
+    rep = Path(__file__).resolve().parents[1] / "results" / "small" / "report"
+    comps = {(r["task"], f"{r['base'].upper()}→{r['method'].upper()}"): r
+             for r in csv.DictReader((rep / "comparisons.csv").open()) if r["kind"] == "pair"}
+    rows = list(csv.DictReader((rep / "table_verdicts.csv").open()))
+    assert {(r["task"], r["pair"]) for r in rows} == set(comps)
+    for r in rows:
+        c = comps[(r["task"], r["pair"])]
+        f = lambda k: float(r[k]) if r[k] else float("nan")           # noqa: E731
+        assert r["verdict_steps"] == vd.verdict(float(c["d_steps_lo"]), float(c["d_steps_hi"]),
+                                                float(c["holm_p_steps"]), f("paper_steps_pct"))
+        m, nb, nh = int(c["holm_m"]), int(c["n_base_steps"]), int(c["n_h_steps"])
+        sd_b, sd_h = float(c["base_steps_se"]) * nb ** 0.5, float(c["h_steps_se"]) * nh ** 0.5
+        assert f("detectable_steps_pct") == pytest.approx(
+            100 * vd.detectable(sd_b, sd_h, nb, nh, 0.05 / m) / float(c["base_steps_mean"]), rel=1e-9)
