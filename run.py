@@ -48,7 +48,8 @@ def _epilog(grid_flags: bool = False) -> str:
             if action.option_strings and action.help not in (None, argparse.SUPPRESS) and "-h" not in action.option_strings:
                 lines.append(f"  {', '.join(action.option_strings):<22} {action.help}")
         lines += ["", "the audit trail in words (Sec. III-D):",
-                  "  --explain RUN_DIR [--step N | --last K]"]
+                  "  --explain RUN_DIR [--step N | --last K]",
+                  "", "play a run's final networks again:", "  --watch RUN_DIR [--episodes N] [--capture-video]"]
     return "\n".join(lines)
 
 
@@ -102,6 +103,41 @@ def explain_main(argv: list[str]) -> int:
     return 0
 
 
+def watch_main(argv: list[str]) -> int:
+    """``run.py --watch RUN_DIR [--episodes N] [--capture-video]``: play a run's final networks
+    (model.pt, or an unfinished run's checkpoint.pt) with its evaluation policy (runkeeper/watch.py)."""
+    import types
+
+    from predicates.registry import TaskError, get_task
+    from runkeeper.cli import UsageError
+    from runkeeper.track import check_capture
+    from runkeeper.watch import WatchError, load_model, read_config, watch
+    parser = argparse.ArgumentParser(prog="run.py --watch")
+    parser.add_argument("--watch", required=True, metavar="RUN_DIR", help="a run folder (or its model.pt / checkpoint.pt)")
+    parser.add_argument("--episodes", type=int, default=1, help="episodes to play (default 1)")
+    parser.add_argument("--capture-video", action="store_true", help="film each episode into RUN_DIR/videos-watch/")
+    ns = parser.parse_args(argv)
+    if ns.episodes <= 0:
+        usage_exit(f"--episodes: must be a positive number of episodes, got {ns.episodes}")
+    from pathlib import Path
+    folder = Path(ns.watch)
+    try:
+        config = read_config(folder if folder.is_dir() else folder.parent)
+        _, step, name = load_model(folder)
+        task = get_task(str(config["args"].get("env", "")))
+        check_capture(types.SimpleNamespace(capture_video=ns.capture_video), task)
+        returns = watch(folder, ns.episodes, ns.capture_video, task)
+    except (WatchError, TaskError, UsageError) as exc:
+        usage_exit(str(exc))
+    args = config["args"]
+    for k, ret in enumerate(returns):
+        print(f"episode {k}: return {ret:.2f}")
+    print(f"{args.get('algo')} on {task.name}, seed {args.get('seed')}: {name} at step {step}, evaluation policy; "
+          f"mean return {sum(returns) / len(returns):.2f} over {len(returns)} episodes"
+          + (f"; videos in {(folder if folder.is_dir() else folder.parent) / 'videos-watch'}" if ns.capture_video else ""))
+    return 0
+
+
 def resolve_task(args, task):
     """The task with the user's own predicate set swapped in (``--predicates``) and/or a seeded
     fraction of its predicates corrupted (``--corrupt``, the stress test of Sec. VIII-A)."""
@@ -142,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if any(a.startswith("--explain") for a in argv):
         return explain_main(argv)
+    if any(a.startswith("--watch") for a in argv):
+        return watch_main(argv)
 
     if "," in known.algo or any(a.startswith(("--seeds", "--protocol", "--report")) for a in argv):
         from protocol import grid

@@ -52,6 +52,7 @@ from runkeeper.checkpoint import (NonFiniteError, SignalFlag, check_finite, chec
 from runkeeper.cli import ALIASES, UsageError, same_setting
 from runkeeper.files import FolderBusy, FolderLock, remove_stale_temporaries
 from runkeeper.runlog import Run, folder_state, run_dir
+from runkeeper.watch import networks, save_model
 
 CHECKPOINT_FORMAT = 3          # 3: episode statistics in the envs (RecordEpisodeStatistics), evals.csv 8 columns
 #: older formats ``resume`` still reads: 2 is migrated by ``from_format_2``
@@ -196,7 +197,8 @@ class Keeper:
                 "parts": {k: v.state_dict() for k, v in self.parts.items()}, "rng": rng_state(),
                 "rngs": {k: g.bit_generator.state for k, g in self.rngs.items()},
                 "envs": env_state(self.envs), "run": self.run.state_dict(), "loop": loop,
-                "next_save": self.next_save, "audit": self.audit.state_dict()})
+                "next_save": self.next_save, "audit": self.audit.state_dict(),
+                "nets": networks(self.parts)})                # for run.py --watch (runkeeper/watch.py)
             self.saved_step = step
         if self.flag.requested:
             saved = (f"checkpoint saved in {self.run.dir}; run the same command again to resume (--fresh starts "
@@ -276,6 +278,7 @@ class Keeper:
         summary.json; returns the summary with ``run_dir``."""
         self.check_parameters(step)
         self.run.final_evaluate(step, policy, beta)
+        save_model(self.run.dir, networks(self.parts), step, self.args.algo, self.task.name)   # model.pt, for --watch
         return {**self.run.finish(step, **extra), "run_dir": str(self.run.dir)}
 
     def fail(self, exc: BaseException, step: int, **extra) -> dict:

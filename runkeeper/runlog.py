@@ -146,7 +146,7 @@ class EarlyStopper:
         return step - self.best_step >= self.patience
 
 
-RUN_FILES = ("evals.csv", "train.csv", "summary.json", "audit.jsonl", "trace.jsonl", "explain.html", "checkpoint.pt")
+RUN_FILES = ("evals.csv", "train.csv", "summary.json", "audit.jsonl", "trace.jsonl", "explain.html", "checkpoint.pt", "model.pt")
 #: what --track and --capture-video leave, removed with RUN_FILES when a run starts over
 RUN_GLOBS = ("events.out.tfevents.*", "videos/eval-step*.mp4")
 
