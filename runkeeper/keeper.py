@@ -264,7 +264,7 @@ class Keeper:
         if restarted:
             self.audit.episode_end(step)                  # a traced episode is cut here
         if self.run.tracker is not None:
-            self.run.tracker.purge_step = step            # TensorBoard drops the events written after it
+            self.run.tracker.purge_step = step + 1        # TensorBoard drops the events after it (train.csv keeps <= step)
         set_rng_state(ckpt["rng"])                        # last: nothing above may draw after it
         return {**loop, "step": step}
 

@@ -154,3 +154,43 @@ def test_png_bytes_decode_to_the_same_pixels():
     raw = zlib.decompress(data[41:41 + n])
     rows = [raw[y * (1 + 21) + 1:(y + 1) * (1 + 21)] for y in range(5)]
     assert (w, h) == (7, 5) and np.array_equal(np.frombuffer(b"".join(rows), np.uint8).reshape(5, 7, 3), img)
+
+
+# ---------------------------------------------------------------- resumption
+
+def _stop_at_first_checkpoint(monkeypatch, argv):
+    """Run until the first checkpoint is due and stop there as SIGTERM would (no sleeping)."""
+    import signal
+
+    from runkeeper import keeper as keeper_mod
+    original = keeper_mod.Keeper.maybe_save
+
+    def save_then_stop(self, step, **loop):
+        if step >= self.next_save:
+            self.flag.requested, self.flag.signum = True, signal.SIGTERM
+        return original(self, step, **loop)
+
+    monkeypatch.setattr(keeper_mod.Keeper, "maybe_save", save_then_stop)
+    with pytest.raises(SystemExit) as exc:
+        run.main(argv)
+    assert exc.value.code == 128 + signal.SIGTERM
+    monkeypatch.setattr(keeper_mod.Keeper, "maybe_save", original)
+
+
+def test_a_resumed_run_has_tensorboard_rows_at_the_steps_of_train_csv(tmp_path, monkeypatch):
+    argv = ["--algo", "ppo", "--env", "CartPole-v1", *PPO_TINY, "--total-steps", "512", "--eval-every", "256",
+            "--eval-episodes", "2", "--out", str(tmp_path), "--quiet", "--no-early-stop", "--checkpoint-every", "384",
+            "--track", "tensorboard"]
+    _stop_at_first_checkpoint(monkeypatch, argv)
+    assert run.main(argv) == 0                                     # the same command continues it
+    folder = tmp_path / "CartPole-v1" / "ppo" / "seed0"
+    train = list(csv.DictReader(open(folder / "train.csv")))
+    metric_steps = [int(r["step"]) for r in train if r["value_loss"]]
+    assert metric_steps == list(range(64, 513, 64))                # the row at the checkpoint's step (384) included
+    tb = _scalars(folder)
+    assert [s for s, _ in tb["losses/value_loss"]] == metric_steps
+    assert [v for _, v in tb["losses/value_loss"]] == pytest.approx([float(r["value_loss"]) for r in train
+                                                                     if r["value_loss"]])
+    assert [s for s, _ in tb["charts/episodic_return"]] == [int(r["step"]) for r in train if r["episode_return"]]
+    evals = list(csv.DictReader(open(folder / "evals.csv")))
+    assert [s for s, _ in tb["eval/episodic_return"]] == [int(r["step"]) for r in evals] == [0, 256, 512]
