@@ -53,10 +53,11 @@ TRACE_STEPS = 256
 
 class AuditLog:
     """Bounded, append-only decision and reward log of one run (see module doc); with ``trace`` also
-    the trace of a few whole episodes.  ``listener``, when set, receives each audit.jsonl record
-    (``runkeeper.track.Tracker``)."""
+    the trace of a few whole episodes.  ``tally``, when set (``runkeeper.track.Tracker`` under
+    ``--track``), receives the record of *every* decision and shaped reward of sub-env 0, not only the
+    sampled ones audit.jsonl keeps: the tracker's curves are means over all of them."""
 
-    listener = None
+    tally = None
 
     def __init__(self, run_dir: Path, total_steps: int, prior: HeuristicPrior | None,
                  action_names: Sequence[str] = (), predicate_names: Sequence[str] = (),
@@ -100,8 +101,6 @@ class AuditLog:
     def _write(self, rec: dict) -> None:
         self.fh.write(json.dumps(rec) + "\n")
         self.fh.flush()
-        if self.listener is not None:
-            self.listener(rec)
 
     def _trace(self, rec: dict) -> None:
         self.tfh.write(json.dumps(rec) + "\n")
@@ -125,10 +124,19 @@ class AuditLog:
         return {"episode": self._traced - 1, "t": self._trace_t - 1, "frame": frame() if frame is not None else None}
 
     def decision_due(self, step: int) -> bool:
-        return self.enabled and self.prior is not None and (step >= self._next_decision or self.trace_live)
+        return self.enabled and self.prior is not None and (step >= self._next_decision or self.trace_live
+                                                             or self.tally is not None)
 
     def reward_due(self, step: int) -> bool:
-        return self.enabled and self.lam != 0.0 and self.alpha.size > 0 and step >= self._next_reward
+        return self.shaping_on and step >= self._next_reward
+
+    @property
+    def shaping_on(self) -> bool:
+        return self.enabled and self.lam != 0.0 and self.alpha.size > 0
+
+    def reward_wanted(self, step: int) -> bool:
+        """The shaped reward of ``step`` goes somewhere: audit.jsonl, the trace or the tally."""
+        return self.reward_due(step) or self.trace_reward_due(step) or (self.shaping_on and self.tally is not None)
 
     def decision(self, step: int, state_id: int, action: int, logits: torch.Tensor, h_hat: torch.Tensor,
                  beta: float, branch: str = "sample", frame=None) -> None:
@@ -143,6 +151,8 @@ class AuditLog:
                "p_prior": float((logp[a] + d.log_odds[0, a]).exp()),
                "log_odds": float(d.log_odds[0, a]), "log_z": float(d.log_z[0]),
                "components": dict(zip(COMPONENTS, contrib))}
+        if self.tally is not None:
+            self.tally(rec)
         if step >= self._next_decision:
             self._write(rec)
             self._next_decision = step + self.every
@@ -167,6 +177,8 @@ class AuditLog:
                "action": a, "beta": float(beta), "runner_up": b, "margin": float(score[a] - score[b]),
                "q_margin": float(q[a] - q[b]), "q_choice": int(np.argmax(q)),
                "components": dict(zip(COMPONENTS, (contrib[a] - contrib[b]).tolist()))}
+        if self.tally is not None:
+            self.tally(rec)
         if step >= self._next_decision:
             self._write(rec)
             self._next_decision = step + self.every
@@ -185,6 +197,8 @@ class AuditLog:
                if psi_s is not None and self.alpha.size > 0 else np.zeros(0))
         rec = {"kind": "reward", "step": int(step), "reward": float(reward), "shaped": float(shaped),
                "terminated": bool(terminated), "increments": dict(zip(names, inc.tolist()))}
+        if self.tally is not None and self.shaping_on:
+            self.tally(rec)
         if self.reward_due(step):
             self._write(rec)
             self._next_reward = step + self.every
@@ -315,7 +329,7 @@ class Audit:
     def reward(self, step: int, reward, shaped, psi_s, info: dict, terminated, truncated) -> None:
         """Sub-env 0's shaped reward with its per-predicate increments; ``psi_s`` are the predicates of
         the states the step started from, ``info`` the step's (the real s' where an episode ended)."""
-        if self.log.reward_due(step) or self.log.trace_reward_due(step):
+        if self.log.reward_wanted(step):
             from hp_hr.potential import final_info_field
             done = np.logical_or(terminated, truncated)
             has_psi = psi_s is not None and "psi" in info

@@ -126,7 +126,7 @@ class Keeper:
         if backends:
             from runkeeper.track import Tracker
             self.run.tracker = Tracker(self.run.dir, args, task, backends, resume=self.run.resuming)
-            self.audit.log.listener = self.run.tracker.audit_record   # hp/<sub-score>, hr/<predicate> means
+            self.audit.log.tally = self.run.tracker.audit_record      # hp/<sub-score>, hr/<predicate> means
         self.every = int(args.checkpoint_every)
         self.next_save = self.every if self.every > 0 else math.inf
         self.saved_step: int | None = None

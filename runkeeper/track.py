@@ -11,16 +11,18 @@ CleanRL's tag names where CleanRL has one, plus what the method adds (``TAGS`` b
     eval/episodic_return, eval/return_std, eval/steps, eval/seconds   each evaluation (evals.csv)
     hp/beta_t                                        the prior's strength
     hp/<sub-score>        mean named contribution beta_t w_k h_hat_k(s, a) of sama, dana, bheda, danda
-                          to log pi'(a|s) - log pi(a|s), over the audited decisions since the last row
+                          to log pi'(a|s) - log pi(a|s), over sub-env 0's decisions since the last row
     hp/log_z, hp/log_odds the same decisions' log Z_s and log-odds change (Sec. III-D)
     hp/margin_<sub-score> DQN's greedy decisions: the component's share of the margin over the runner-up
-    hr/<predicate>        mean increment lambda alpha_j (gamma psi_j(s') - psi_j(s)) of the audited rewards
+    hr/<predicate>        mean increment lambda alpha_j (gamma psi_j(s') - psi_j(s)) of sub-env 0's rewards
     hr/share_<predicate>  its share of the shaping's magnitude, sum |increment_j| / sum_j' |increment_j'|
     hr/shaping            the mean r' - r of the same rewards
 
-The hp/ and hr/ means come from the audit trail's records (``runkeeper.audit.AuditLog.listener``), a
-bounded sample that is computed anyway: tracking adds nothing to a training step, only a call per
-finished episode, per metrics row and per audit record.  Without the audit (``--no-audit``, or an
+The hp/ and hr/ means are running sums over every decision and shaped reward of sub-env 0 since the
+previous metrics row, not over the audit trail's bounded sample (at a 3M-step budget and 2000 records
+that would be one or two decisions a point): under ``--track`` the audit trail hands each of them to
+``Tracker.audit_record`` (``runkeeper.audit.AuditLog.tally``), one float64 decomposition per step,
+which draws no random number and changes no other log.  Without the audit (``--no-audit``, or an
 algorithm without prior and shaping) those tags are absent.
 
 ``--track wandb`` (an optional extra: ``pip install wandb``) starts a Weights & Biases run synced from
@@ -139,7 +141,8 @@ class Tracker:
         self._counts[tag] = self._counts.get(tag, 0) + 1
 
     def audit_record(self, rec: dict) -> None:
-        """Accumulate one audit record (runkeeper/audit.py) into the means of the next metrics row."""
+        """Add one decision or reward record of sub-env 0 (runkeeper/audit.py) to the running sums whose
+        means the next metrics row writes."""
         if rec.get("kind") == "decision":
             greedy = rec.get("branch") == "greedy"
             for k, v in rec["components"].items():

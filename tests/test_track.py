@@ -18,7 +18,7 @@ PPO_TINY = ["--num-envs", "2", "--steps-per-update", "64", "--minibatch-size", "
 
 
 def _train(tmp_path, *extra, algo="h-ppo", env="CartPole-v1", steps="512"):
-    argv = ["--algo", algo, "--env", env, *PPO_TINY, "--total-steps", steps, "--eval-every", "256",
+    argv = ["--algo", algo, "--env", env, *(PPO_TINY if "ppo" in algo else ()), "--total-steps", steps, "--eval-every", "256",
             "--eval-episodes", "2", "--out", str(tmp_path), "--quiet", "--checkpoint-every", "0", *extra]
     assert run.main(argv) == 0
     return tmp_path / env / algo / "seed0"
@@ -194,3 +194,35 @@ def test_a_resumed_run_has_tensorboard_rows_at_the_steps_of_train_csv(tmp_path, 
     assert [s for s, _ in tb["charts/episodic_return"]] == [int(r["step"]) for r in train if r["episode_return"]]
     evals = list(csv.DictReader(open(folder / "evals.csv")))
     assert [s for s, _ in tb["eval/episodic_return"]] == [int(r["step"]) for r in evals] == [0, 256, 512]
+
+
+DQN_TINY = ["--learning-starts", "100", "--buffer-size", "2000", "--batch-size", "16", "--target-update", "100",
+            "--epsilon-steps", "400", "--log-every", "100", "--num-envs", "1"]
+
+
+@pytest.mark.parametrize("algo, extra, tags", [
+    ("h-ppo", (), ("hp/sama", "hp/danda", "hp/log_z", "hp/log_odds", "hr/upright", "hr/shaping", "hr/share_upright")),
+    ("h-dqn", DQN_TINY, ("hp/margin_sama", "hp/margin_dana", "hr/upright", "hr/shaping")),
+])
+def test_the_priors_curves_are_means_over_every_decision_not_the_audit_sample(tmp_path, algo, extra, tags):
+    """With the audit's sample at every step (512 steps, 2000 records) the curves are the means of
+    audit.jsonl's records between metrics rows; with a sample of 8 records they are the same numbers."""
+    full = _train(tmp_path / "full", "--track", "tensorboard", *extra, algo=algo)
+    sparse = _train(tmp_path / "sparse", "--track", "tensorboard", "--audit-records", "8", *extra, algo=algo)
+    records = [json.loads(line) for line in open(full / "audit.jsonl")][1:]
+    assert len(records) > 400 and len(open(sparse / "audit.jsonl").readlines()) <= 1 + 2 * 8
+    a, b = _scalars(full), _scalars(sparse)
+    for tag in tags:
+        assert len(a[tag]) >= 4 and a[tag] == b[tag], tag
+    # the numbers: the means of every decision's record between rows (h-dqn: the greedy margins; its
+    # decision at step t comes before the step and the metrics row at t after it)
+    metrics = [int(r["step"]) for r in csv.DictReader(open(full / "train.csv")) if r["beta"]]
+    greedy = algo == "h-dqn"
+    before = (lambda s, lo, hi: lo <= s < hi) if greedy else (lambda s, lo, hi: lo < s <= hi)  # noqa: E731
+    means = {}
+    for lo, hi in zip([0] + metrics, metrics):
+        vals = [r["components"]["sama"] for r in records if r["kind"] == "decision"
+                and (r["branch"] == "greedy") == greedy and before(r["step"], lo, hi)]
+        if vals:
+            means[hi] = float(np.mean(vals))
+    assert dict(a["hp/margin_sama" if greedy else "hp/sama"]) == pytest.approx(means)
