@@ -49,7 +49,8 @@ def _epilog(grid_flags: bool = False) -> str:
                 lines.append(f"  {', '.join(action.option_strings):<22} {action.help}")
         lines += ["", "the audit trail in words (Sec. III-D):",
                   "  --explain RUN_DIR [--step N | --last K]",
-                  "", "play a run's final networks again:", "  --watch RUN_DIR [--episodes N] [--capture-video]"]
+                  "", "play a run's final networks again:", "  --watch RUN_DIR [--episodes N] [--capture-video]",
+                  "", "rerun a run's flags (those given beside it override them):", "  --config RUN_DIR/config.json"]
     return "\n".join(lines)
 
 
@@ -164,8 +165,49 @@ def resolve_task(args, task):
     return task
 
 
+def config_argv(argv: list[str]) -> list[str]:
+    """``--config FILE``: the flags of a run's config.json (its "args") in place of ``--config FILE``,
+    ahead of the flags given beside it, which therefore override them (argparse keeps the last).
+    ``resume`` and ``fresh`` are left out: they belong to the run folder, not to the run.  Bad input
+    exits with status 2 and one line, before anything is written."""
+    import dataclasses
+    import json
+    from pathlib import Path
+    where = [i for i, a in enumerate(argv) if a == "--config" or a.startswith("--config=")]
+    if not where:
+        return argv
+    if len(where) > 1:
+        usage_exit("--config: given more than once; give one run's config.json")
+    i = where[0]
+    if argv[i] == "--config" and i + 1 >= len(argv):
+        usage_exit("--config: expected a file, e.g. --config runs/CartPole-v1/ppo/seed0/config.json")
+    path = Path(argv[i].split("=", 1)[1] if "=" in argv[i] else argv[i + 1])
+    rest = argv[:i] + argv[i + (1 if "=" in argv[i] else 2):]
+    try:
+        saved = json.loads(path.read_text()).get("args")
+        if not isinstance(saved, dict) or not isinstance(saved.get("algo"), str):
+            raise ValueError
+    except (OSError, ValueError, AttributeError):
+        usage_exit(f"--config: {path} is not a run's config.json (a JSON object whose \"args\" name the run's "
+                   "flags); give <out>/<task>/<algo>/seed<k>/config.json")
+    from runkeeper.cli import ALIASES
+    fields = {f.name: f for f in dataclasses.fields(load_algorithm(saved["algo"]).Args)}
+    flags = []
+    for key, value in saved.items():
+        key = ALIASES.get(key, key)
+        if key not in fields:
+            usage_exit(f"--config: {path} has the argument {key!r}, which --algo {saved['algo']} does not "
+                       "take (written by another version of the code); pass the flags yourself")
+        if key in ("resume", "fresh") or not fields[key].metadata.get("cli", True) or value is None:
+            continue
+        flag = "--" + key.replace("_", "-")
+        flags.append((flag if value else "--no-" + flag[2:]) if isinstance(value, bool) else f"{flag}={value}")
+    return flags + rest
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    argv = config_argv(argv)              # --config FILE: a run's flags, overridden by those beside it
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--algo", default="")
     pre.add_argument("--threads", type=int, default=1)

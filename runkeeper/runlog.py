@@ -255,7 +255,10 @@ class Run:
         self._last_step, self._last_time = 0, None
         self.sps = 0.0
         self.bar = None
-        if not args.quiet:
+        if not args.quiet and not sys.stderr.isatty():     # a batch job's log: a plain line every 5%
+            from runkeeper.track import PlainProgress
+            self.bar = PlainProgress(self.total, f"{args.algo} {task.name} s{args.seed}", sys.stderr)
+        elif not args.quiet:
             from tqdm import tqdm
             self.bar = tqdm(total=self.total, file=sys.stderr, unit="step", dynamic_ncols=True,
                             desc=f"{args.algo} {task.name} s{args.seed}")

@@ -32,6 +32,7 @@ the same event files (``sync_tensorboard``, as CleanRL does); ``WANDB_PROJECT`` 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import struct
 import zlib
@@ -260,3 +261,51 @@ def png_bytes(frame: np.ndarray) -> bytes:
 
     return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0))
             + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+# --------------------------------------------------------------------------------------------
+# Progress in a batch job's log
+# --------------------------------------------------------------------------------------------
+
+class PlainProgress:
+    """The progress bar's stand-in where its stream is not a terminal (a batch job's log file, a
+    pipe): one plain line each time the run passes another ``every`` (5%) of its budget, instead of
+    tqdm's carriage-return-joined updates.  It offers the part of tqdm's interface ``Run`` uses: the
+    line is printed at the ``set_postfix`` that follows the ``update`` passing a mark, so that it
+    carries the steps/s just measured (``Run._progress``: about once a second)."""
+
+    def __init__(self, total: int, desc: str, file, every: float = 0.05):
+        self.total, self.desc, self.file, self.n = int(total), desc, file, 0
+        self.stride = max(1, math.ceil(every * self.total))
+        self.next_mark = min(self.stride, self.total)
+        self.postfix: dict = {}
+        self.pending = False
+
+    def update(self, k: int) -> None:
+        self.n += int(k)
+        if self.n >= self.next_mark:                     # the last mark is the budget itself
+            self.next_mark = min((self.n // self.stride + 1) * self.stride, self.total) \
+                if self.n < self.total else math.inf
+            self.pending = True
+
+    def set_postfix(self, refresh: bool = False, **kw) -> None:
+        self.postfix = kw
+        if self.pending:
+            self.pending = False
+            print(self.line(), file=self.file, flush=True)
+
+    def line(self) -> str:
+        """``<desc>: step N/TOTAL (P%), S steps/s, last eval E, ETA H:MM:SS``."""
+        try:
+            rate = float(self.postfix.get("sps", "nan"))
+        except ValueError:
+            rate = math.nan
+        eta = (self.total - self.n) / rate if rate > 0 else math.nan
+        eta_text = "?" if not math.isfinite(eta) else \
+            f"{int(eta) // 3600}:{int(eta) % 3600 // 60:02d}:{int(eta) % 60:02d}"
+        return (f"{self.desc}: step {self.n:,}/{self.total:,} ({100 * self.n / max(self.total, 1):.0f}%), "
+                f"{rate:,.0f} steps/s, last eval {self.postfix.get('eval', '-')}, ETA {eta_text}")
+
+    def close(self) -> None:
+        if self.pending:
+            self.set_postfix(**self.postfix)

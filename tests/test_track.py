@@ -226,3 +226,47 @@ def test_the_priors_curves_are_means_over_every_decision_not_the_audit_sample(tm
         if vals:
             means[hi] = float(np.mean(vals))
     assert dict(a["hp/margin_sama" if greedy else "hp/sama"]) == pytest.approx(means)
+
+
+# ---------------------------------------------------------------- progress in a batch job's log
+
+def test_plain_progress_prints_a_line_every_5_percent_with_rate_and_eta():
+    import io
+
+    from runkeeper.track import PlainProgress
+    out = io.StringIO()
+    bar = PlainProgress(1000, "ppo CartPole-v1 s0", out)
+    bar.set_postfix(sps="0")
+    for step in range(10, 1001, 10):
+        bar.update(10)
+        bar.set_postfix(sps="100", **({"eval": "21.50"} if step >= 300 else {}))
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert "\r" not in out.getvalue() and len(lines) == 20
+    import re
+    parsed = [re.search(r"step ([\d,]+)/([\d,]+) \((\d+)%\), (\d+) steps/s, last eval (\S+), ETA (\S+)", x).groups()
+              for x in lines]
+    assert [int(p[0].replace(",", "")) for p in parsed] == list(range(50, 1001, 50))
+    assert [int(p[2]) for p in parsed] == list(range(5, 101, 5))
+    s500 = parsed[9]
+    assert s500[3] == "100" and s500[4] == "21.50" and s500[5] == "0:00:05"     # 500 steps left at 100/s
+    assert parsed[0][4] == "-" and parsed[-1][5] == "0:00:00"
+
+
+def test_a_run_whose_stderr_is_not_a_terminal_logs_plain_lines(tmp_path, monkeypatch, capsys):
+    import itertools
+    import re
+    import time as real_time
+
+    from runkeeper import runlog
+    clock = itertools.count(0.0, 2.0)                              # every progress call is a second apart
+    monkeypatch.setattr(runlog, "time", types.SimpleNamespace(perf_counter=lambda: next(clock),
+                                                             process_time=real_time.process_time))
+    argv = ["--algo", "ppo", "--env", "CartPole-v1", *PPO_TINY, "--total-steps", "512", "--eval-every", "256",
+            "--eval-episodes", "2", "--out", str(tmp_path), "--checkpoint-every", "0", "--no-early-stop"]
+    assert run.main(argv) == 0
+    err = capsys.readouterr().err
+    steps = [int(m.group(1)) for m in re.finditer(r"step ([\d,]+)/512 \(", err)]
+    assert "\r" not in err
+    # 2 envs: every vector step is 2 steps; the first step at or past each 26-step mark, and the budget
+    assert steps == [26 * k for k in range(1, 20)] + [512]
