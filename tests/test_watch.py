@@ -125,3 +125,13 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, finished, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("run.py: error: --"), err
     assert sorted(p.name for p in empty.iterdir()) == ["config.json"]      # nothing written
+
+
+def test_a_fresh_start_replaces_model_pt_and_drops_the_watch_videos(tmp_path, capsys):
+    assert run.main(_argv(tmp_path, "ppo", "CartPole-v1", "256", "--checkpoint-every", "0")) == 0
+    folder = tmp_path / "CartPole-v1" / "ppo" / "seed0"
+    _watch(capsys, folder, "--capture-video")
+    assert list((folder / "videos-watch").glob("*.mp4"))
+    argv = _argv(tmp_path, "ppo", "CartPole-v1", "128", "--checkpoint-every", "0", "--fresh")
+    assert run.main(argv) == 0
+    assert load_model(folder)[1] == 128 and not list((folder / "videos-watch").glob("*.mp4"))
