@@ -49,7 +49,7 @@ def _epilog(grid_flags: bool = False) -> str:
                 lines.append(f"  {', '.join(action.option_strings):<22} {action.help}")
         lines += ["", "the audit trail in words (Sec. III-D):",
                   "  --explain RUN_DIR [--step N | --last K]",
-                  "", "play a run's final networks again:", "  --watch RUN_DIR [--episodes N] [--capture-video]",
+                  "", "play a run's final networks again:", "  --watch RUN_DIR [--episodes N] [--capture-video] [--explain]",
                   "", "rerun a run's flags (those given beside it override them):", "  --config RUN_DIR/config.json"]
     return "\n".join(lines)
 
@@ -112,11 +112,13 @@ def watch_main(argv: list[str]) -> int:
     from predicates.registry import TaskError, get_task
     from runkeeper.cli import UsageError
     from runkeeper.track import check_capture
-    from runkeeper.watch import WatchError, load_model, read_config, watch
+    from runkeeper.watch import WatchError, explain_episode, load_model, read_config, watch
     parser = argparse.ArgumentParser(prog="run.py --watch")
     parser.add_argument("--watch", required=True, metavar="RUN_DIR", help="a run folder (or its model.pt / checkpoint.pt)")
     parser.add_argument("--episodes", type=int, default=1, help="episodes to play (default 1)")
     parser.add_argument("--capture-video", action="store_true", help="film each episode into RUN_DIR/videos-watch/")
+    parser.add_argument("--explain", action="store_true", help="trace the first episode for the explain page "
+                        "(h-a2c, h-ppo, h-dqn): RUN_DIR/watch-explain/explain.html")
     ns = parser.parse_args(argv)
     if ns.episodes <= 0:
         usage_exit(f"--episodes: must be a positive number of episodes, got {ns.episodes}")
@@ -127,6 +129,7 @@ def watch_main(argv: list[str]) -> int:
         _, step, name = load_model(folder)
         task = get_task(str(config["args"].get("env", "")))
         check_capture(types.SimpleNamespace(capture_video=ns.capture_video), task)
+        explained = explain_episode(folder, task) if ns.explain else None     # refused before any video
         returns = watch(folder, ns.episodes, ns.capture_video, task)
     except (WatchError, TaskError, UsageError) as exc:
         usage_exit(str(exc))
@@ -136,6 +139,10 @@ def watch_main(argv: list[str]) -> int:
     print(f"{args.get('algo')} on {task.name}, seed {args.get('seed')}: {name} at step {step}, evaluation policy; "
           f"mean return {sum(returns) / len(returns):.2f} over {len(returns)} episodes"
           + (f"; videos in {(folder if folder.is_dir() else folder.parent) / 'videos-watch'}" if ns.capture_video else ""))
+    if explained is not None:
+        page, n, beta = explained
+        print(f"wrote {page}: episode 0 traced, {n} decisions, the prior's terms at the run's final beta_t = {beta:.4f}"
+              " (the evaluation policy's argmax ignores them)")
     return 0
 
 
@@ -218,10 +225,10 @@ def main(argv: list[str] | None = None) -> int:
 
     from runkeeper.cli import CommonArgs, UsageError, add_dataclass_args, from_namespace, resolve
 
-    if any(a.startswith("--explain") for a in argv):
-        return explain_main(argv)
     if any(a.startswith("--watch") for a in argv):
         return watch_main(argv)
+    if any(a.startswith("--explain") for a in argv):
+        return explain_main(argv)
 
     if "," in known.algo or any(a.startswith(("--seeds", "--protocol", "--report")) for a in argv):
         from protocol import grid

@@ -6,13 +6,17 @@ Q networks, the target networks; no optimiser, replay buffer or HP memory), with
 algorithm and the task.  A checkpoint (``checkpoint.pt``, written periodically and on SIGTERM) carries
 the same networks under ``nets``, so an unfinished run can be watched at its last checkpoint.
 
-    python run.py --watch RUN_DIR [--episodes N] [--capture-video]
+    python run.py --watch RUN_DIR [--episodes N] [--capture-video] [--explain]
 
 loads them and plays the evaluation policy of the run's evaluations (Sec. V-C: argmax of the logits
 or of Q, the Gaussian or squashed mean action; no prior, native rewards) on the evaluation envs,
 episode k from seed ``seed + 10_000 + k`` (the seeds of the evaluations' episodes, so the first
 ``eval_episodes`` returns are the final evaluation's), and prints each episode's return.  With
 ``--capture-video`` each episode is filmed into ``RUN_DIR/videos-watch/`` (gymnasium's RecordVideo).
+With ``--explain`` (discrete-action H-variants) the first episode is also traced for the explain page,
+``RUN_DIR/watch-explain/explain.html``: the prior's terms at the run's final beta_t (0 where the
+schedule anneals to its end, so the page then shows the sub-scores' terms as zero) with the HP memory
+of the run's checkpoint.pt, frozen; the argmax the evaluation takes does not use them.
 Bad input (not a run folder, no networks) is one line and exit status 2.
 """
 from __future__ import annotations
@@ -30,6 +34,8 @@ from runkeeper.files import atomic_write
 MODEL_FILE = "model.pt"
 MODEL_FORMAT = 1
 WATCH_VIDEOS = "videos-watch"
+#: the branch label of a watched decision (the explain page shows it as written)
+EVAL_BRANCH = "evaluation: argmax pi, the prior's terms shown but not applied"
 #: the part that acts in evaluation, by the name the algorithm gives it in the Keeper's ``parts``
 POLICY_PARTS = ("agent", "q_net", "actor")
 
@@ -145,3 +151,88 @@ def watch(run_dir: str | Path, episodes: int = 1, capture_video: bool = False, t
     finally:
         env.close()
     return returns
+
+
+def explain_episode(run_dir: str | Path, task, out: Path | None = None) -> tuple[Path, int, float]:
+    """``--watch RUN_DIR --explain``: play one episode of the evaluation policy and trace it for the
+    explain page (runkeeper/explain_view.py), with the prior's terms at the run's final beta_t
+    (the schedule's value at the networks' step) and its HP memory frozen as checkpoint.pt left it;
+    returns (page, decisions traced, beta).  Discrete-action H-variants (h-a2c, h-ppo, h-dqn) only:
+    the trace explains the evaluation's argmax by the prior's terms, which the greedy action itself
+    ignores (Sec. V-C)."""
+    import base64
+    import types
+
+    from hp_hr.hooks import PriorHook
+    from hp_hr.potential import final_info_field, next_potential, shaped_reward, vector_phi
+    from hp_hr.schedules import beta_schedule
+    from hp_hr.subscores import soft_advantage
+    from runkeeper.audit import AuditLog
+    from runkeeper.checkpoint import CHECKPOINT_FILE
+    from runkeeper.envs import action_names, make_vector_env, obs_tensor
+    from runkeeper.explain_view import write_html
+    from runkeeper.runlog import EVAL_SEED_OFFSET
+    from runkeeper.track import enable_rgb_render, png_bytes
+    folder = Path(run_dir)
+    folder = folder if folder.is_dir() else folder.parent
+    a = read_config(folder)["args"]
+    nets, step, _ = load_model(run_dir)
+    if not float(a.get("beta0", 0.0)) > 0 or not ("agent" in nets or "q_net" in nets):
+        raise WatchError(f"--explain: {folder} is a run of {a.get('algo')} without the prior on discrete actions; "
+                         "the watch trace explains h-a2c, h-ppo and h-dqn runs (beta0 > 0)")
+    try:
+        ckpt = torch.load(folder / CHECKPOINT_FILE, map_location="cpu", weights_only=False)
+        hook_state = ckpt["parts"]["hook"]
+    except Exception:  # noqa: BLE001 -- missing, unreadable or without the hook
+        raise WatchError(f"--explain: {folder / CHECKPOINT_FILE} with the prior's memory is missing or unreadable "
+                         "(a run with --checkpoint-every 0 keeps none); --watch without --explain still plays it") from None
+    ns = types.SimpleNamespace(**{**a, "weights_v": tuple(a["weights_v"])})
+    envs = make_vector_env(task, 1, int(a["seed"]), train=False, alpha=a.get("alpha_v"))
+    hook = PriorHook(ns, envs.single_observation_space, envs.single_action_space)
+    hook.load_state_dict(hook_state)
+    beta = float(beta_schedule(float(a["beta0"]), step, int(a["total_steps"]), float(a["beta_anneal"])))
+    out = Path(out) if out is not None else folder / "watch-explain"
+    out.mkdir(parents=True, exist_ok=True)
+    first = envs.envs[0]
+    log = AuditLog(out, 1, hook.prior, action_names(first), task.predicate_names, getattr(first, "alpha", ()),
+                   float(a["gamma"]), float(a["lam"]), max_records=1, trace=True,
+                   meta={"task": task.name, "algo": a.get("algo"), "seed": a.get("seed"), "total_steps": step,
+                         "watch_beta": beta})
+    base = first.unwrapped
+
+    def frame():
+        image = base.render() if enable_rgb_render(base) else None
+        return base64.b64encode(png_bytes(image)).decode("ascii") if isinstance(image, np.ndarray) else None
+
+    obs, info = envs.reset(seed=int(a["seed"]) + EVAL_SEED_OFFSET)
+    phi_s, t, done = vector_phi(info, 1), 0, False
+    try:
+        while not done and log.trace_live:
+            state = int(hook.memory.codes(np.asarray(obs)[:1])[0])
+            psi_s = info.get("psi")
+            with torch.no_grad():
+                if "agent" in nets:
+                    head, _ = nets["agent"](obs_tensor(obs, torch.device("cpu")))
+                    adv = soft_advantage(head).numpy() if a.get("danda") == "soft" else None
+                    _, h_hat = hook.scores(obs, adv, info, phi_s, update=False)
+                    action = head.argmax(-1).numpy()
+                    log.decision(t, state, int(action[0]), head[0], torch.as_tensor(np.asarray(h_hat[0])), beta,
+                                 branch=EVAL_BRANCH, frame=frame)
+                else:
+                    q = nets["q_net"](torch.as_tensor(obs)).numpy()
+                    _, h_hat = hook.scores(obs, q, info, phi_s, update=False, numpy=True, centre=True)
+                    action = q.argmax(-1)
+                    log.greedy_decision(t, state, int(action[0]), q[0], h_hat[0], beta, frame=frame)
+            obs, reward, terminated, truncated, info = envs.step(action)
+            done = bool(terminated[0] or truncated[0])
+            phi_next = next_potential(info, terminated, truncated)
+            shaped = shaped_reward(reward, phi_s, phi_next, float(a["gamma"]), float(a["lam"]))
+            psi_next = final_info_field(info, "psi", np.array([done]))[0] if psi_s is not None and "psi" in info else None
+            log.reward(t, float(reward[0]), float(shaped[0]), None if psi_next is None else np.asarray(psi_s[0]),
+                       psi_next, bool(terminated[0]), task.predicate_names)
+            phi_s, t = vector_phi(info, 1), t + 1
+    finally:
+        log.close()
+        envs.close()
+    page, _, n = write_html(out, out / "explain.html", None)
+    return Path(page), n, beta

@@ -135,3 +135,44 @@ def test_a_fresh_start_replaces_model_pt_and_drops_the_watch_videos(tmp_path, ca
     argv = _argv(tmp_path, "ppo", "CartPole-v1", "128", "--checkpoint-every", "0", "--fresh")
     assert run.main(argv) == 0
     assert load_model(folder)[1] == 128 and not list((folder / "videos-watch").glob("*.mp4"))
+
+
+@pytest.mark.parametrize("algo, extra", [
+    ("h-ppo", ["--beta-anneal", "0"]),
+    ("h-ppo", []),                                                   # annealed: beta_t is 0 at the end
+    ("h-dqn", ["--beta-anneal", "0", "--learning-starts", "100", "--batch-size", "16", "--log-every", "100"]),
+])
+def test_watch_explain_traces_the_episode_with_the_priors_terms_at_the_final_beta(tmp_path, capsys, algo, extra):
+    import json
+
+    from runkeeper.audit import check_record
+    assert run.main(_argv(tmp_path, algo, "CartPole-v1", "256", "--checkpoint-every", "128", *extra)) == 0
+    folder = tmp_path / "CartPole-v1" / algo / "seed0"
+    capsys.readouterr()
+    returns = _watch(capsys, folder, "--explain")
+    page = folder / "watch-explain" / "explain.html"
+    assert page.is_file() and page.stat().st_size > 1000
+    recs = [json.loads(x) for x in open(folder / "watch-explain" / "trace.jsonl")][1:]
+    decisions = [r for r in recs if r["kind"] == "decision"]
+    assert len(decisions) == min(int(returns[0]), 256)               # CartPole pays 1 a step
+    final = 0.6 if extra else 0.0                                     # no annealing: the final beta is beta0
+    assert {r["beta"] for r in decisions} == {final}
+    assert any(abs(v) > 1e-6 for r in decisions for v in r["components"].values()) == bool(extra)
+    if algo == "h-ppo":
+        assert all(check_record(r) for r in decisions)               # sum of the terms - log Z = log-odds
+    else:
+        assert all(r["branch"] == "greedy" for r in decisions)
+        assert all(abs(r["margin"] - r["q_margin"] - sum(r["components"].values())) < 1e-9 for r in decisions)
+
+
+def test_watch_explain_refuses_a_run_without_the_prior_or_its_memory(tmp_path, capsys):
+    assert run.main(_argv(tmp_path, "ppo", "CartPole-v1", "128", "--checkpoint-every", "128")) == 0
+    assert run.main(_argv(tmp_path, "h-ppo", "CartPole-v1", "128", "--checkpoint-every", "0")) == 0
+    capsys.readouterr()
+    for algo in ("ppo", "h-ppo"):
+        with pytest.raises(SystemExit) as exc:
+            run.main(["--watch", str(tmp_path / "CartPole-v1" / algo / "seed0"), "--explain"])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("run.py: error: --explain"), err
+        assert not (tmp_path / "CartPole-v1" / algo / "seed0" / "watch-explain").exists()
