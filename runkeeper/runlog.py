@@ -148,7 +148,8 @@ class EarlyStopper:
 
 RUN_FILES = ("evals.csv", "train.csv", "summary.json", "audit.jsonl", "trace.jsonl", "explain.html", "checkpoint.pt", "model.pt")
 #: what --track and --capture-video leave, removed with RUN_FILES when a run starts over
-RUN_GLOBS = ("events.out.tfevents.*", "videos/eval-step*.mp4", "videos-watch/watch-episode-*.mp4")
+RUN_GLOBS = ("events.out.tfevents.*", "videos/eval-step*.mp4", "videos-watch/watch-episode-*.mp4",
+             "watch-explain/*.*")
 
 
 def cpu_kind() -> dict[str, str]:

@@ -131,10 +131,13 @@ def test_a_fresh_start_replaces_model_pt_and_drops_the_watch_videos(tmp_path, ca
     assert run.main(_argv(tmp_path, "ppo", "CartPole-v1", "256", "--checkpoint-every", "0")) == 0
     folder = tmp_path / "CartPole-v1" / "ppo" / "seed0"
     _watch(capsys, folder, "--capture-video")
+    (folder / "watch-explain").mkdir()
+    (folder / "watch-explain" / "trace.jsonl").write_text("{}\n")     # as --explain leaves it
     assert list((folder / "videos-watch").glob("*.mp4"))
     argv = _argv(tmp_path, "ppo", "CartPole-v1", "128", "--checkpoint-every", "0", "--fresh")
     assert run.main(argv) == 0
     assert load_model(folder)[1] == 128 and not list((folder / "videos-watch").glob("*.mp4"))
+    assert not list((folder / "watch-explain").iterdir())
 
 
 @pytest.mark.parametrize("algo, extra", [
