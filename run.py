@@ -48,7 +48,9 @@ def _epilog(grid_flags: bool = False) -> str:
             if action.option_strings and action.help not in (None, argparse.SUPPRESS) and "-h" not in action.option_strings:
                 lines.append(f"  {', '.join(action.option_strings):<22} {action.help}")
         lines += ["", "the audit trail in words (Sec. III-D):",
-                  "  --explain RUN_DIR [--step N | --last K]"]
+                  "  --explain RUN_DIR [--step N | --last K]",
+                  "", "play a run's final networks again:", "  --watch RUN_DIR [--episodes N] [--capture-video] [--explain]",
+                  "", "rerun a run's flags (those given beside it override them):", "  --config RUN_DIR/config.json"]
     return "\n".join(lines)
 
 
@@ -104,6 +106,48 @@ def explain_main(argv: list[str]) -> int:
     return 0
 
 
+def watch_main(argv: list[str]) -> int:
+    """``run.py --watch RUN_DIR [--episodes N] [--capture-video]``: play a run's final networks
+    (model.pt, or an unfinished run's checkpoint.pt) with its evaluation policy (runkeeper/watch.py)."""
+    import types
+
+    from predicates.registry import TaskError, get_task
+    from runkeeper.cli import UsageError
+    from runkeeper.track import check_capture
+    from runkeeper.watch import WatchError, explain_episode, load_model, read_config, watch
+    parser = argparse.ArgumentParser(prog="run.py --watch")
+    parser.add_argument("--watch", required=True, metavar="RUN_DIR", help="a run folder (or its model.pt / checkpoint.pt)")
+    parser.add_argument("--episodes", type=int, default=1, help="episodes to play (default 1)")
+    parser.add_argument("--capture-video", action="store_true", help="film each episode into RUN_DIR/videos-watch/")
+    parser.add_argument("--explain", action="store_true", help="trace the first episode for the explain page "
+                        "(h-a2c, h-ppo, h-dqn): RUN_DIR/watch-explain/explain.html")
+    ns = parser.parse_args(argv)
+    if ns.episodes <= 0:
+        usage_exit(f"--episodes: must be a positive number of episodes, got {ns.episodes}")
+    from pathlib import Path
+    folder = Path(ns.watch)
+    try:
+        config = read_config(folder if folder.is_dir() else folder.parent)
+        _, step, name = load_model(folder)
+        task = get_task(str(config["args"].get("env", "")))
+        check_capture(types.SimpleNamespace(capture_video=ns.capture_video), task)
+        explained = explain_episode(folder, task) if ns.explain else None     # refused before any video
+        returns = watch(folder, ns.episodes, ns.capture_video, task)
+    except (WatchError, TaskError, UsageError) as exc:
+        usage_exit(str(exc))
+    args = config["args"]
+    for k, ret in enumerate(returns):
+        print(f"episode {k}: return {ret:.2f}")
+    print(f"{args.get('algo')} on {task.name}, seed {args.get('seed')}: {name} at step {step}, evaluation policy; "
+          f"mean return {sum(returns) / len(returns):.2f} over {len(returns)} episodes"
+          + (f"; videos in {(folder if folder.is_dir() else folder.parent) / 'videos-watch'}" if ns.capture_video else ""))
+    if explained is not None:
+        page, n, beta = explained
+        print(f"wrote {page}: episode 0 traced, {n} decisions, the prior's terms at the run's final beta_t = {beta:.4f}"
+              " (the evaluation policy's argmax ignores them)")
+    return 0
+
+
 def resolve_task(args, task):
     """The task with the user's own predicate set swapped in (``--predicates``) and/or a seeded
     fraction of its predicates corrupted (``--corrupt``, the stress test of Sec. VIII-A)."""
@@ -146,8 +190,49 @@ def load_task(name: str, get_task):
         raise UsageError(f"--env {name}: {what} ({advice})") from None
 
 
+def config_argv(argv: list[str]) -> list[str]:
+    """``--config FILE``: the flags of a run's config.json (its "args") in place of ``--config FILE``,
+    ahead of the flags given beside it, which therefore override them (argparse keeps the last).
+    ``resume`` and ``fresh`` are left out: they belong to the run folder, not to the run.  Bad input
+    exits with status 2 and one line, before anything is written."""
+    import dataclasses
+    import json
+    from pathlib import Path
+    where = [i for i, a in enumerate(argv) if a == "--config" or a.startswith("--config=")]
+    if not where:
+        return argv
+    if len(where) > 1:
+        usage_exit("--config: given more than once; give one run's config.json")
+    i = where[0]
+    if argv[i] == "--config" and i + 1 >= len(argv):
+        usage_exit("--config: expected a file, e.g. --config runs/CartPole-v1/ppo/seed0/config.json")
+    path = Path(argv[i].split("=", 1)[1] if "=" in argv[i] else argv[i + 1])
+    rest = argv[:i] + argv[i + (1 if "=" in argv[i] else 2):]
+    try:
+        saved = json.loads(path.read_text()).get("args")
+        if not isinstance(saved, dict) or not isinstance(saved.get("algo"), str):
+            raise ValueError
+    except (OSError, ValueError, AttributeError):
+        usage_exit(f"--config: {path} is not a run's config.json (a JSON object whose \"args\" name the run's "
+                   "flags); give <out>/<task>/<algo>/seed<k>/config.json")
+    from runkeeper.cli import ALIASES
+    fields = {f.name: f for f in dataclasses.fields(load_algorithm(saved["algo"]).Args)}
+    flags = []
+    for key, value in saved.items():
+        key = ALIASES.get(key, key)
+        if key not in fields:
+            usage_exit(f"--config: {path} has the argument {key!r}, which --algo {saved['algo']} does not "
+                       "take (written by another version of the code); pass the flags yourself")
+        if key in ("resume", "fresh") or not fields[key].metadata.get("cli", True) or value is None:
+            continue
+        flag = "--" + key.replace("_", "-")
+        flags.append((flag if value else "--no-" + flag[2:]) if isinstance(value, bool) else f"{flag}={value}")
+    return flags + rest
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    argv = config_argv(argv)              # --config FILE: a run's flags, overridden by those beside it
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--algo", default="")
     pre.add_argument("--env", default="")
@@ -162,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     torch.set_num_threads(known.threads)
 
+    if any(a.startswith("--watch") for a in argv):
+        return watch_main(argv)
     if any(a.startswith("--explain") for a in argv):
         return explain_main(argv)
 

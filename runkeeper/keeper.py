@@ -57,6 +57,7 @@ from runkeeper.checkpoint import (CHECKPOINT_FILE, CheckpointError, NonFiniteErr
 from runkeeper.cli import UsageError, same_setting
 from runkeeper.files import FolderBusy, FolderLock, remove_stale_temporaries
 from runkeeper.runlog import TRAIN_FIELDS, Run, check_logs, folder_state, run_dir
+from runkeeper.watch import networks, save_model
 
 CHECKPOINT_FORMAT = 3          # 3: episode statistics in the envs (RecordEpisodeStatistics), evals.csv 8 columns
 #: arguments a continuation may change: they alter nothing that is computed
@@ -134,7 +135,7 @@ class Keeper:
         if backends:
             from runkeeper.track import Tracker
             self.run.tracker = Tracker(self.run.dir, args, task, backends, resume=self.run.resuming)
-            self.audit.log.listener = self.run.tracker.audit_record   # hp/<sub-score>, hr/<predicate> means
+            self.audit.log.tally = self.run.tracker.audit_record      # hp/<sub-score>, hr/<predicate> means
         self.every = int(args.checkpoint_every)
         self.next_save = self.every if self.every > 0 else math.inf
         self.saved_step: int | None = None
@@ -205,7 +206,8 @@ class Keeper:
                 "parts": {k: v.state_dict() for k, v in self.parts.items()}, "rng": rng_state(),
                 "rngs": {k: g.bit_generator.state for k, g in self.rngs.items()},
                 "envs": env_state(self.envs), "run": self.run.state_dict(), "loop": loop,
-                "next_save": self.next_save, "audit": self.audit.state_dict()})
+                "next_save": self.next_save, "audit": self.audit.state_dict(),
+                "nets": networks(self.parts)})                # for run.py --watch (runkeeper/watch.py)
             self.saved_step = step
         if self.flag.requested:
             saved = (f"checkpoint saved in {self.run.dir}; run the same command again to resume (--fresh starts "
@@ -269,7 +271,7 @@ class Keeper:
         if restarted:
             self.audit.episode_end(step)                  # a traced episode is cut here
         if self.run.tracker is not None:
-            self.run.tracker.purge_step = step            # TensorBoard drops the events written after it
+            self.run.tracker.purge_step = step + 1        # TensorBoard drops the events after it (train.csv keeps <= step)
         set_rng_state(ckpt["rng"])                        # last: nothing above may draw after it
         return {**loop, "step": step}
 
@@ -283,6 +285,7 @@ class Keeper:
         summary.json; returns the summary with ``run_dir``."""
         self.check_parameters(step)
         self.run.final_evaluate(step, policy, beta)
+        save_model(self.run.dir, networks(self.parts), step, self.args.algo, self.task.name)   # model.pt, for --watch
         return {**self.run.finish(step, **extra), "run_dir": str(self.run.dir)}
 
     def fail(self, exc: BaseException, step: int, **extra) -> dict:

@@ -132,9 +132,11 @@ class EarlyStopper:
         return step - self.best_step >= self.patience
 
 
-RUN_FILES = ("evals.csv", "train.csv", "summary.json", "audit.jsonl", "trace.jsonl", "explain.html", "checkpoint.pt")
-#: what --track, --capture-video and --explain --html leave, removed with RUN_FILES when a run starts over
-RUN_GLOBS = ("events.out.tfevents.*", "videos/eval-step*.mp4", "explain-ep*.html")
+RUN_FILES = ("evals.csv", "train.csv", "summary.json", "audit.jsonl", "trace.jsonl", "explain.html", "checkpoint.pt",
+             "model.pt")
+#: what --track, --capture-video, --explain --html and --watch leave, removed with RUN_FILES when a run starts over
+RUN_GLOBS = ("events.out.tfevents.*", "videos/eval-step*.mp4", "explain-ep*.html", "videos-watch/watch-episode-*.mp4",
+             "watch-explain/*.*")
 
 
 def cpu_kind() -> dict[str, str]:
@@ -290,7 +292,10 @@ class Run:
         self._last_step, self._last_time = 0, None
         self.sps = 0.0
         self.bar = None
-        if not args.quiet:
+        if not args.quiet and not sys.stderr.isatty():     # a batch job's log: a plain line every 5%
+            from runkeeper.track import PlainProgress
+            self.bar = PlainProgress(self.total, f"{args.algo} {task.name} s{args.seed}", sys.stderr)
+        elif not args.quiet:
             from tqdm import tqdm
             self.bar = tqdm(total=self.total, file=sys.stderr, unit="step", dynamic_ncols=True,
                             desc=f"{args.algo} {task.name} s{args.seed}")

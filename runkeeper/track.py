@@ -11,16 +11,18 @@ CleanRL's tag names where CleanRL has one, plus what the method adds (``TAGS`` b
     eval/episodic_return, eval/return_std, eval/steps, eval/seconds   each evaluation (evals.csv)
     hp/beta_t                                        the prior's strength
     hp/<sub-score>        mean named contribution beta_t w_k h_hat_k(s, a) of sama, dana, bheda, danda
-                          to log pi'(a|s) - log pi(a|s), over the audited decisions since the last row
+                          to log pi'(a|s) - log pi(a|s), over sub-env 0's decisions since the last row
     hp/log_z, hp/log_odds the same decisions' log Z_s and log-odds change (Sec. III-D)
     hp/margin_<sub-score> DQN's greedy decisions: the component's share of the margin over the runner-up
-    hr/<predicate>        mean increment lambda alpha_j (gamma psi_j(s') - psi_j(s)) of the audited rewards
+    hr/<predicate>        mean increment lambda alpha_j (gamma psi_j(s') - psi_j(s)) of sub-env 0's rewards
     hr/share_<predicate>  its share of the shaping's magnitude, sum |increment_j| / sum_j' |increment_j'|
     hr/shaping            the mean r' - r of the same rewards
 
-The hp/ and hr/ means come from the audit trail's records (``runkeeper.audit.AuditLog.listener``), a
-bounded sample that is computed anyway: tracking adds nothing to a training step, only a call per
-finished episode, per metrics row and per audit record.  Without the audit (``--no-audit``, or an
+The hp/ and hr/ means are running sums over every decision and shaped reward of sub-env 0 since the
+previous metrics row, not over the audit trail's bounded sample (at a 3M-step budget and 2000 records
+that would be one or two decisions a point): under ``--track`` the audit trail hands each of them to
+``Tracker.audit_record`` (``runkeeper.audit.AuditLog.tally``), one float64 decomposition per step,
+which draws no random number and changes no other log.  Without the audit (``--no-audit``, or an
 algorithm without prior and shaping) those tags are absent.
 
 ``--track wandb`` (an optional extra: ``pip install wandb``) starts a Weights & Biases run synced from
@@ -30,6 +32,7 @@ the same event files (``sync_tensorboard``, as CleanRL does); ``WANDB_PROJECT`` 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import struct
 import zlib
@@ -139,7 +142,8 @@ class Tracker:
         self._counts[tag] = self._counts.get(tag, 0) + 1
 
     def audit_record(self, rec: dict) -> None:
-        """Accumulate one audit record (runkeeper/audit.py) into the means of the next metrics row."""
+        """Add one decision or reward record of sub-env 0 (runkeeper/audit.py) to the running sums whose
+        means the next metrics row writes."""
         if rec.get("kind") == "decision":
             greedy = rec.get("branch") == "greedy"
             for k, v in rec["components"].items():
@@ -257,3 +261,51 @@ def png_bytes(frame: np.ndarray) -> bytes:
 
     return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0))
             + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+# --------------------------------------------------------------------------------------------
+# Progress in a batch job's log
+# --------------------------------------------------------------------------------------------
+
+class PlainProgress:
+    """The progress bar's stand-in where its stream is not a terminal (a batch job's log file, a
+    pipe): one plain line each time the run passes another ``every`` (5%) of its budget, instead of
+    tqdm's carriage-return-joined updates.  It offers the part of tqdm's interface ``Run`` uses: the
+    line is printed at the ``set_postfix`` that follows the ``update`` passing a mark, so that it
+    carries the steps/s just measured (``Run._progress``: about once a second)."""
+
+    def __init__(self, total: int, desc: str, file, every: float = 0.05):
+        self.total, self.desc, self.file, self.n = int(total), desc, file, 0
+        self.stride = max(1, math.ceil(every * self.total))
+        self.next_mark = min(self.stride, self.total)
+        self.postfix: dict = {}
+        self.pending = False
+
+    def update(self, k: int) -> None:
+        self.n += int(k)
+        if self.n >= self.next_mark:                     # the last mark is the budget itself
+            self.next_mark = min((self.n // self.stride + 1) * self.stride, self.total) \
+                if self.n < self.total else math.inf
+            self.pending = True
+
+    def set_postfix(self, refresh: bool = False, **kw) -> None:
+        self.postfix = kw
+        if self.pending:
+            self.pending = False
+            print(self.line(), file=self.file, flush=True)
+
+    def line(self) -> str:
+        """``<desc>: step N/TOTAL (P%), S steps/s, last eval E, ETA H:MM:SS``."""
+        try:
+            rate = float(self.postfix.get("sps", "nan"))
+        except ValueError:
+            rate = math.nan
+        eta = (self.total - self.n) / rate if rate > 0 else math.nan
+        eta_text = "?" if not math.isfinite(eta) else \
+            f"{int(eta) // 3600}:{int(eta) % 3600 // 60:02d}:{int(eta) % 60:02d}"
+        return (f"{self.desc}: step {self.n:,}/{self.total:,} ({100 * self.n / max(self.total, 1):.0f}%), "
+                f"{rate:,.0f} steps/s, last eval {self.postfix.get('eval', '-')}, ETA {eta_text}")
+
+    def close(self) -> None:
+        if self.pending:
+            self.set_postfix(**self.postfix)

@@ -18,7 +18,7 @@ PPO_TINY = ["--num-envs", "2", "--steps-per-update", "64", "--minibatch-size", "
 
 
 def _train(tmp_path, *extra, algo="h-ppo", env="CartPole-v1", steps="512"):
-    argv = ["--algo", algo, "--env", env, *PPO_TINY, "--total-steps", steps, "--eval-every", "256",
+    argv = ["--algo", algo, "--env", env, *(PPO_TINY if "ppo" in algo else ()), "--total-steps", steps, "--eval-every", "256",
             "--eval-episodes", "2", "--out", str(tmp_path), "--quiet", "--checkpoint-every", "0", *extra]
     assert run.main(argv) == 0
     return tmp_path / env / algo / "seed0"
@@ -154,3 +154,119 @@ def test_png_bytes_decode_to_the_same_pixels():
     raw = zlib.decompress(data[41:41 + n])
     rows = [raw[y * (1 + 21) + 1:(y + 1) * (1 + 21)] for y in range(5)]
     assert (w, h) == (7, 5) and np.array_equal(np.frombuffer(b"".join(rows), np.uint8).reshape(5, 7, 3), img)
+
+
+# ---------------------------------------------------------------- resumption
+
+def _stop_at_first_checkpoint(monkeypatch, argv):
+    """Run until the first checkpoint is due and stop there as SIGTERM would (no sleeping)."""
+    import signal
+
+    from runkeeper import keeper as keeper_mod
+    original = keeper_mod.Keeper.maybe_save
+
+    def save_then_stop(self, step, **loop):
+        if step >= self.next_save:
+            self.flag.requested, self.flag.signum = True, signal.SIGTERM
+        return original(self, step, **loop)
+
+    monkeypatch.setattr(keeper_mod.Keeper, "maybe_save", save_then_stop)
+    with pytest.raises(SystemExit) as exc:
+        run.main(argv)
+    assert exc.value.code == 128 + signal.SIGTERM
+    monkeypatch.setattr(keeper_mod.Keeper, "maybe_save", original)
+
+
+def test_a_resumed_run_has_tensorboard_rows_at_the_steps_of_train_csv(tmp_path, monkeypatch):
+    argv = ["--algo", "ppo", "--env", "CartPole-v1", *PPO_TINY, "--total-steps", "512", "--eval-every", "256",
+            "--eval-episodes", "2", "--out", str(tmp_path), "--quiet", "--no-early-stop", "--checkpoint-every", "384",
+            "--track", "tensorboard"]
+    _stop_at_first_checkpoint(monkeypatch, argv)
+    assert run.main(argv) == 0                                     # the same command continues it
+    folder = tmp_path / "CartPole-v1" / "ppo" / "seed0"
+    train = list(csv.DictReader(open(folder / "train.csv")))
+    metric_steps = [int(r["step"]) for r in train if r["value_loss"]]
+    assert metric_steps == list(range(64, 513, 64))                # the row at the checkpoint's step (384) included
+    tb = _scalars(folder)
+    assert [s for s, _ in tb["losses/value_loss"]] == metric_steps
+    assert [v for _, v in tb["losses/value_loss"]] == pytest.approx([float(r["value_loss"]) for r in train
+                                                                     if r["value_loss"]])
+    assert [s for s, _ in tb["charts/episodic_return"]] == [int(r["step"]) for r in train if r["episode_return"]]
+    evals = list(csv.DictReader(open(folder / "evals.csv")))
+    assert [s for s, _ in tb["eval/episodic_return"]] == [int(r["step"]) for r in evals] == [0, 256, 512]
+
+
+DQN_TINY = ["--learning-starts", "100", "--buffer-size", "2000", "--batch-size", "16", "--target-update", "100",
+            "--epsilon-steps", "400", "--log-every", "100", "--num-envs", "1"]
+
+
+@pytest.mark.parametrize("algo, extra, tags", [
+    ("h-ppo", (), ("hp/sama", "hp/danda", "hp/log_z", "hp/log_odds", "hr/upright", "hr/shaping", "hr/share_upright")),
+    ("h-dqn", DQN_TINY, ("hp/margin_sama", "hp/margin_dana", "hr/upright", "hr/shaping")),
+])
+def test_the_priors_curves_are_means_over_every_decision_not_the_audit_sample(tmp_path, algo, extra, tags):
+    """With the audit's sample at every step (512 steps, 2000 records) the curves are the means of
+    audit.jsonl's records between metrics rows; with a sample of 8 records they are the same numbers."""
+    full = _train(tmp_path / "full", "--track", "tensorboard", *extra, algo=algo)
+    sparse = _train(tmp_path / "sparse", "--track", "tensorboard", "--audit-records", "8", *extra, algo=algo)
+    records = [json.loads(line) for line in open(full / "audit.jsonl")][1:]
+    assert len(records) > 400 and len(open(sparse / "audit.jsonl").readlines()) <= 1 + 2 * 8
+    a, b = _scalars(full), _scalars(sparse)
+    for tag in tags:
+        assert len(a[tag]) >= 4 and a[tag] == b[tag], tag
+    # the numbers: the means of every decision's record between rows (h-dqn: the greedy margins; its
+    # decision at step t comes before the step and the metrics row at t after it)
+    metrics = [int(r["step"]) for r in csv.DictReader(open(full / "train.csv")) if r["beta"]]
+    greedy = algo == "h-dqn"
+    before = (lambda s, lo, hi: lo <= s < hi) if greedy else (lambda s, lo, hi: lo < s <= hi)  # noqa: E731
+    means = {}
+    for lo, hi in zip([0] + metrics, metrics):
+        vals = [r["components"]["sama"] for r in records if r["kind"] == "decision"
+                and (r["branch"] == "greedy") == greedy and before(r["step"], lo, hi)]
+        if vals:
+            means[hi] = float(np.mean(vals))
+    assert dict(a["hp/margin_sama" if greedy else "hp/sama"]) == pytest.approx(means)
+
+
+# ---------------------------------------------------------------- progress in a batch job's log
+
+def test_plain_progress_prints_a_line_every_5_percent_with_rate_and_eta():
+    import io
+
+    from runkeeper.track import PlainProgress
+    out = io.StringIO()
+    bar = PlainProgress(1000, "ppo CartPole-v1 s0", out)
+    bar.set_postfix(sps="0")
+    for step in range(10, 1001, 10):
+        bar.update(10)
+        bar.set_postfix(sps="100", **({"eval": "21.50"} if step >= 300 else {}))
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert "\r" not in out.getvalue() and len(lines) == 20
+    import re
+    parsed = [re.search(r"step ([\d,]+)/([\d,]+) \((\d+)%\), (\d+) steps/s, last eval (\S+), ETA (\S+)", x).groups()
+              for x in lines]
+    assert [int(p[0].replace(",", "")) for p in parsed] == list(range(50, 1001, 50))
+    assert [int(p[2]) for p in parsed] == list(range(5, 101, 5))
+    s500 = parsed[9]
+    assert s500[3] == "100" and s500[4] == "21.50" and s500[5] == "0:00:05"     # 500 steps left at 100/s
+    assert parsed[0][4] == "-" and parsed[-1][5] == "0:00:00"
+
+
+def test_a_run_whose_stderr_is_not_a_terminal_logs_plain_lines(tmp_path, monkeypatch, capsys):
+    import itertools
+    import re
+    import time as real_time
+
+    from runkeeper import runlog
+    clock = itertools.count(0.0, 2.0)                              # every progress call is a second apart
+    monkeypatch.setattr(runlog, "time", types.SimpleNamespace(perf_counter=lambda: next(clock),
+                                                             process_time=real_time.process_time))
+    argv = ["--algo", "ppo", "--env", "CartPole-v1", *PPO_TINY, "--total-steps", "512", "--eval-every", "256",
+            "--eval-episodes", "2", "--out", str(tmp_path), "--checkpoint-every", "0", "--no-early-stop"]
+    assert run.main(argv) == 0
+    err = capsys.readouterr().err
+    steps = [int(m.group(1)) for m in re.finditer(r"step ([\d,]+)/512 \(", err)]
+    assert "\r" not in err
+    # 2 envs: every vector step is 2 steps; the first step at or past each 26-step mark, and the budget
+    assert steps == [26 * k for k in range(1, 20)] + [512]
