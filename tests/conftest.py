@@ -187,3 +187,117 @@ def short_evaluate(self, policy, step=0):
             break
     env.close()
     return [total], n
+
+
+# ---------------------------------------------------------------------------------------------
+# The fast tier: ``python -m pytest -q -m "not slow"`` for the edit-test loop
+# ---------------------------------------------------------------------------------------------
+
+import pytest  # noqa: E402
+
+#: The tests the fast tier leaves out, marked ``slow`` here in one table (the test files are left
+#: alone).  An entry is a file of tests/ (all its tests) or ``file::function`` (every
+#: parametrisation of that test function).  Slow: the golden runs, the learning runs, the
+#: every-task smoke runs, the kill-and-resume runs, the grid and report runs through run.py, Ray, the
+#: benchmarks and the convergence experiments, and whatever shares a module fixture with them.
+#: Kept fast: the unit tests of the method (prior, sub-scores, memory, SIR, potential, schedules)
+#: and each algorithm's quick tests of its method lines on the Corridor probe task (those
+#: tests/mutations.py names).  tests/test_tiers.py fails when an entry names no test.
+SLOW = (
+    "test_bench_smoke.py",
+    "test_golden.py",
+    "test_resume_format2.py",
+    "test_a2c.py::test_a2c_learns_cartpole",
+    "test_a2c.py::test_cli_smoke_every_task",
+    "test_a2c.py::test_same_seed_same_run",
+    "test_dqn.py::test_cli_smoke",
+    "test_dqn.py::test_dqn_learns_cartpole",
+    "test_dqn_reliability.py::test_atari_resumes_with_new_episodes_and_finishes",
+    "test_dqn_reliability.py::test_audit_changes_nothing",
+    "test_dqn_reliability.py::test_explain_on_a_real_h_dqn_run",
+    "test_dqn_reliability.py::test_non_finite_update_stops_and_marks_the_run_failed",
+    "test_dqn_reliability.py::test_resume_refuses_other_settings_and_unreadable_checkpoints",
+    "test_dqn_reliability.py::test_sigkill_then_resume_equals_the_uninterrupted_run",
+    "test_dqn_reliability.py::test_sigterm_saves_and_exits_then_the_run_resumes_exactly",
+    "test_explain_view.py::test_explain_html_from_a_real_hppo_doorkey_run",
+    "test_explain_view.py::test_explain_html_refuses_what_it_cannot_show",
+    "test_explain_view.py::test_the_page_loads_in_a_headless_browser",
+    "test_grid.py::test_a_run_outlives_its_killed_grid_without_a_broken_pipe",
+    "test_grid.py::test_grid_process_killed_midway_then_restarted",
+    "test_grid.py::test_hours_starts_only_the_runs_that_end_in_time_and_the_same_command_starts_the_rest",
+    "test_grid.py::test_killed_grid_finishes_what_is_missing_and_duplicates_nothing",
+    "test_grid.py::test_ray_backend_runs_two_tiny_runs",
+    "test_grid.py::test_ray_backend_skips_a_run_another_process_finished_meanwhile",
+    "test_grid.py::test_real_tiny_grid_through_run_py",
+    "test_grid.py::test_sigterm_to_the_grid_stops_its_runs_unfinished_and_the_same_command_continues",
+    "test_grid.py::test_tuning_selects_by_median_steps_reduction",
+    "test_kernels.py::test_continuous_candidates_give_the_same_bits",
+    "test_kernels.py::test_discrete_stream_gives_the_same_bits_with_and_without_lookahead_and_advantage",
+    "test_kernels.py::test_tensor_outputs_match_and_frozen_statistics_stay_frozen",
+    "test_powered.py::test_welch_power_matches_a_simulation",
+    "test_ppo.py::test_cli_smoke_every_task",
+    "test_ppo.py::test_h_ppo_with_beta_zero_acts_from_pi_theta",
+    "test_ppo.py::test_kl_is_logged_positive_for_h_ppo_and_zero_for_ppo",
+    "test_ppo.py::test_ppo_learns_cartpole",
+    "test_ppo.py::test_same_seed_same_run_and_other_seed_differs",
+    "test_ppo_reliability.py::test_an_env_that_cannot_be_saved_resumes_with_fresh_episodes_and_finishes",
+    "test_ppo_reliability.py::test_continuous_h_ppo_audits_the_candidate_pick",
+    "test_ppo_reliability.py::test_h_ppo_audit_is_exact_bounded_and_explained",
+    "test_ppo_reliability.py::test_injected_nan_stops_marks_failed_and_keeps_the_good_checkpoint",
+    "test_ppo_reliability.py::test_sigkill_then_resume_gives_the_uninterrupted_run",
+    "test_ppo_reliability.py::test_sigterm_checkpoints_and_exits_then_resume_is_exact_with_prior_and_audit",
+    "test_ppo_reliability.py::test_the_audit_changes_nothing_in_the_run",
+    "test_prior.py::test_lemma2_q_learning_with_misleading_prior_converges_to_optimal_policy",
+    "test_prior.py::test_without_annealing_the_misleading_prior_keeps_q_learning_from_the_optimum",
+    "test_properties.py::test_decomposition_and_bounds_hold_for_any_input",
+    "test_report.py::test_figures_are_non_empty_pngs",
+    "test_report.py::test_numbers_make_sense",
+    "test_report.py::test_overhead_and_robustness",
+    "test_report.py::test_report_through_run_py",
+    "test_report.py::test_tables_have_the_papers_columns",
+    "test_report_robust.py::test_bad_summary_and_bad_out_give_one_line",
+    "test_report_robust.py::test_report_is_byte_identical_when_run_twice",
+    "test_results.py::test_every_committed_run_comes_from_code_that_computes_the_golden_numbers",
+    "test_results.py::test_the_report_rebuilt_from_the_committed_runs_gives_the_committed_tables",
+    "test_rnd_ppo.py::test_cli_smoke_every_task",
+    "test_rnd_ppo.py::test_rnd_ppo_learns_cartpole",
+    "test_sac.py::test_cli_smoke_on_every_continuous_task",
+    "test_sac.py::test_hsac_prior_on_changes_behaviour_and_logs_sir",
+    "test_sac.py::test_hsac_with_hooks_off_reproduces_sac_and_runs_are_deterministic",
+    "test_sac.py::test_logged_beta_follows_the_schedule_to_zero",
+    "test_sac.py::test_sac_learns_pendulum",
+    "test_sac_reliability.py::test_a_checkpoint_of_another_version_is_refused",
+    "test_sac_reliability.py::test_a_nan_stops_the_run_marks_it_failed_and_keeps_the_checkpoint",
+    "test_sac_reliability.py::test_explain_on_a_real_hsac_run_and_a_box2d_resume",
+    "test_sac_reliability.py::test_no_audit_gives_the_same_run",
+    "test_sac_reliability.py::test_sigkill_then_resume_equals_the_uninterrupted_run",
+    "test_sac_reliability.py::test_sigterm_checkpoints_exits_143_and_resumes_exactly",
+    "test_sokoban.py::test_lookahead_matches_copied_env",
+    "test_tasks.py::test_atari_episode_statistics_count_the_native_score",
+    "test_tasks.py::test_atari_score_bytes_follow_native_reward",
+    "test_tasks.py::test_atari_train_clips_reward_eval_does_not",
+    "test_tasks.py::test_breakout_ball_is_served_on_reset_and_after_each_lost_life",
+    "test_tasks.py::test_breakout_first_evaluation_of_an_untrained_policy_is_short",
+    "test_tasks.py::test_doorkey_lookahead_matches_copied_env",
+    "test_tasks.py::test_fire_only_where_the_game_has_it",
+    "test_track.py::test_capture_video_writes_one_mp4_per_evaluation_and_changes_no_number",
+    "test_track.py::test_wandb_run_is_synced_from_the_tensorboard_files",
+)
+
+
+def slow_keys(item) -> tuple[str, str]:
+    """The two ways an entry of SLOW can name a collected test: its file, and file::function (the
+    function's name without the parametrisation, so that an entry covers every case of it)."""
+    try:
+        file = item.path.relative_to(os.path.dirname(os.path.abspath(__file__))).as_posix()
+    except ValueError:                   # a test outside tests/ (named on the command line)
+        return "", ""
+    function = getattr(item, "originalname", None) or item.name.split("[")[0]
+    return file, f"{file}::{function}"
+
+
+def pytest_collection_modifyitems(config, items):
+    slow = set(SLOW)
+    for item in items:
+        if slow.intersection(slow_keys(item)):
+            item.add_marker(pytest.mark.slow)
