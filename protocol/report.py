@@ -69,7 +69,7 @@ from typing import Sequence
 
 from protocol import endpoints as ep
 from protocol import stats as st
-from protocol import tables, verdicts
+from protocol import components, tables, verdicts
 from protocol.comparisons import adjust, assign_families, choose_primary, compare_all, parent_of
 from protocol.figures import make_figures
 from protocol.tables import DETAIL_COLS, PER_RUN_COLS, Writer, _families_text
@@ -210,6 +210,8 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
     tables.secondary_tables(w, comps, fam_info)
     tables.tests_table(w, comps, fam_info)
     verdicts.table(w, pairs, per_run, n_boot)
+    component_rows, more_notes = components.table(w, groups)
+    notes += more_notes
     tables.ablation_matrix(w, comps, pairs, groups)
     tables.robustness_table(w, comps, fam_info)
     aggregates, more_notes = tables.robust_tables(w, pairs, thresholds, by_group, groups, n_boot)
@@ -217,6 +219,7 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
     tables.overhead_table(w, by_group, per_run)
     if figures:
         figs, fig_notes = make_figures(out, groups, thresholds, comps, n_boot, aggregates)
+        figs += components.figure(out, component_rows)
         w.files += figs
         notes += fig_notes
         w.md.append("### Figures\n\n" + "\n".join(f"![{Path(f).stem}]({Path(f).name})" for f in figs) + "\n"
