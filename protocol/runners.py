@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import datetime as _dt
+import json
 import math
 import os
 import platform
@@ -203,7 +204,7 @@ def run_local(jobs: Sequence[Job], out: Path, workers: int, entry: Path, report=
             except Exception as exc:          # could not even start the process
                 o = Outcome(job, "failed", None, 0.0, error=repr(exc))
             outcomes.append(o)
-            report(_progress_line(k, len(jobs), o))
+            report(_progress_line(k, len(jobs), o, out, _eta_s(outcomes, len(jobs), workers)))
     return outcomes
 
 
@@ -235,12 +236,40 @@ def run_ray(jobs: Sequence[Job], out: Path, workers: int, entry: Path, address: 
         except Exception as exc:              # the task itself died (node lost, ...)
             o = Outcome(job, "failed", None, 0.0, error=repr(exc))
         outcomes.append(o)
-        report(_progress_line(len(outcomes), len(jobs), o))
+        report(_progress_line(len(outcomes), len(jobs), o, out, _eta_s(outcomes, len(jobs), workers)))
     return outcomes
 
 
-def _progress_line(k: int, n: int, o: Outcome) -> str:
+def _final_score(out: Path, job: Job) -> str:
+    """A finished run's final score from its summary.json, '' where it cannot be read."""
+    try:
+        score = json.loads((job.folder(out) / "summary.json").read_text()).get("final_score")
+    except (OSError, ValueError, AttributeError):
+        return ""
+    return f"{score:.4g}" if isinstance(score, (int, float)) else ""
+
+
+def _eta_s(outcomes: Sequence[Outcome], n: int, workers: int) -> float | None:
+    """The time left: the runs not yet done times the mean wall time of those that ran, over the
+    workers; None before any run has run (skipped and deferred runs took no time)."""
+    ran = [o.wall_s for o in outcomes if o.status in ("finished", "failed") and o.wall_s > 0]
+    if not ran:
+        return None
+    return (n - len(outcomes)) * (sum(ran) / len(ran)) / max(1, workers)
+
+
+def _clock(seconds: float) -> str:
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def _progress_line(k: int, n: int, o: Outcome, out: Path | None = None, eta_s: float | None = None) -> str:
     head = f"[{k}/{n}] {o.status:<8} {o.job.label()} ({o.wall_s:.1f} s)"
+    if o.status == "finished" and out is not None and (score := _final_score(out, o.job)):
+        head += f", final score {score}"
+    if eta_s is not None and k < n:
+        head += f"; about {_clock(eta_s)} left"
     if o.status == "failed":
         head += "\n    " + o.error.replace("\n", "\n    ") + f"\n    full log: {o.log}"
     return head

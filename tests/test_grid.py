@@ -716,3 +716,21 @@ def test_report_family_reaches_the_report(tmp_path, monkeypatch):
     assert grid.main(["--report", str(tmp_path), "--report-family", "full"]) == 0
     assert seen == {"family": "full"}
     assert grid.main(["--report", str(tmp_path)]) == 0 and seen == {"family": "paper"}
+
+
+def test_progress_line_gives_the_final_score_and_the_time_left(tmp_path):
+    """A grid's line per finished run: its final score (summary.json) and the time the rest will take."""
+    from protocol.jobs import Job
+    from protocol.runners import Outcome, _eta_s, _progress_line
+    job = Job("ppo", "CartPole-v1", 3)
+    folder = job.folder(tmp_path)
+    folder.mkdir(parents=True)
+    (folder / "summary.json").write_text('{"status": "finished", "final_score": 123.456}')
+    done = [Outcome(job, "finished", 0, 100.0), Outcome(Job("ppo", "CartPole-v1", 4), "skipped"),
+            Outcome(Job("ppo", "CartPole-v1", 5), "finished", 0, 300.0)]
+    eta = _eta_s(done, 10, workers=2)
+    assert eta == pytest.approx(7 * 200.0 / 2)                # 7 left, 200 s a run, two at a time
+    line = _progress_line(3, 10, done[0], tmp_path, eta)
+    assert "final score 123.5" in line and "about 11m40s left" in line
+    assert _eta_s(done[1:2], 10, 2) is None                   # nothing has run yet: no guess
+    assert "left" not in _progress_line(10, 10, done[0], tmp_path, 5.0)
