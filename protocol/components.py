@@ -109,37 +109,41 @@ def table(w, groups: dict) -> tuple[list[dict], list[str]]:
     return out, warnings(out)
 
 
-def figure(out_dir: Path, table_rows: Sequence[dict]) -> list[str]:
-    """fig7_components: one 4 x 4 correlation matrix per (task, method), as PNG."""
+def figure(out_dir: Path, table_rows: Sequence[dict]) -> list:
+    """fig7_components: one 4 x 4 correlation matrix per (task, method), as PDF and PNG with its caption
+    (protocol/figures.py's ``Drawn``)."""
     if not table_rows:
         return []
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    n = len(table_rows)
-    cols = min(n, 3)
-    nrows = -(-n // cols)
-    fig, axes = plt.subplots(nrows, cols, figsize=(3.1 * cols + 0.9, 3.0 * nrows), squeeze=False,
-                             constrained_layout=True)
-    for k, ax in enumerate(axes.flat):
-        if k >= n:
-            ax.set_axis_off()
-            continue
-        r = table_rows[k]
-        m = np.eye(len(NAMES))
-        for (i, a), (j, b) in itertools.combinations(enumerate(NAMES), 2):
-            m[i, j] = m[j, i] = r[f"r_{a}_{b}"]
-        im = ax.imshow(m, vmin=-1, vmax=1, cmap="RdBu_r")
-        ax.set_xticks(range(len(NAMES)), NAMES, rotation=45, fontsize=8)
-        ax.set_yticks(range(len(NAMES)), NAMES if k % cols == 0 else [], fontsize=8)
-        ax.set_title(f"{r['task']} {r['method']}", fontsize=8)
-        for i, j in itertools.product(range(len(NAMES)), repeat=2):
-            if i != j:
-                dark = math.isfinite(m[i, j]) and abs(m[i, j]) > 0.6
-                ax.text(j, i, "n/a" if not math.isfinite(m[i, j]) else f"{m[i, j]:.2f}", ha="center", va="center",
-                        fontsize=8, color="white" if dark else "black")
-    fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.8)
-    path = Path(out_dir) / "fig7_components.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return [str(path)]
+    from protocol import figures
+    with figures.print_style():
+        import matplotlib.pyplot as plt
+        n = len(table_rows)
+        cols = min(n, 3)
+        nrows = -(-n // cols)
+        fig, axes = plt.subplots(nrows, cols, figsize=(3.1 * cols + 0.9, 3.0 * nrows), squeeze=False,
+                                 constrained_layout=True)
+        for k, ax in enumerate(axes.flat):
+            if k >= n:
+                ax.set_axis_off()
+                continue
+            r = table_rows[k]
+            m = np.eye(len(NAMES))
+            for (i, a), (j, b) in itertools.combinations(enumerate(NAMES), 2):
+                m[i, j] = m[j, i] = r[f"r_{a}_{b}"]
+            im = ax.imshow(m, vmin=-1, vmax=1, cmap="RdBu_r")
+            ax.set_xticks(range(len(NAMES)), NAMES, rotation=45)
+            ax.set_yticks(range(len(NAMES)), NAMES if k % cols == 0 else [])
+            ax.set_title(f"{r['task']} {r['method']}")
+            for i, j in itertools.product(range(len(NAMES)), repeat=2):
+                if i != j:
+                    dark = math.isfinite(m[i, j]) and abs(m[i, j]) > 0.6
+                    ax.text(j, i, "n/a" if not math.isfinite(m[i, j]) else f"{m[i, j]:.2f}", ha="center",
+                            va="center", fontsize=figures.MIN_PT, color="white" if dark else "black")
+        fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.8)
+        path = Path(out_dir) / "fig7_components.png"
+        figures._save_fig(fig, path)
+        plt.close(fig)
+    caption = (f"Fig. 7: {CAPTION}; each panel the Pearson r of the sub-scores over the audited decisions of one "
+               f"(task, H-variant) (runs with an audit trail: {figures.seeds_text(r['runs'] for r in table_rows)}; "
+               f"decisions per panel in table_components), n/a where a term is constant; a description, no test.")
+    return [figures._drawn(path, caption)]

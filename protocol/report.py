@@ -20,9 +20,9 @@ the tests with their Holm families, the secondary baselines, the ablations (as a
 none / HP only / HR only / HP+HR per task and pair), the robustness stress test, the robust
 aggregates (IQM, optimality gap, probability of improvement, performance profiles, IQM
 sample-efficiency curves; rliable's method, protocol/stats.py) and the overhead table (Sec. IV-H).
-Figures (PNG): convergence curves (Fig. 2), ablations vs beta0 / lambda (Fig. 3), per-task
-steps-to-80% reduction (Fig. 4), IQM sample-efficiency curves (Fig. 5), performance profiles
-(Fig. 6), and from the runs' audit logs (audit.jsonl) the log-odds contributions by component
+Figures (each a PDF and a 300-dpi PNG, captioned in report.md): convergence curves (Fig. 2),
+ablations vs beta0 / lambda (Fig. 3), per-task steps-to-80% reduction (Fig. 4), IQM
+sample-efficiency curves (Fig. 5), performance profiles (Fig. 6), and from the runs' audit logs (audit.jsonl) the log-odds contributions by component
 (Fig. 1a) and the predicate shaping contributions (Fig. 1b).  A figure that cannot be drawn is
 named in report.md with the reason.
 
@@ -72,6 +72,7 @@ from protocol import stats as st
 from protocol import components, tables, verdicts
 from protocol.comparisons import adjust, assign_families, choose_primary, compare_all, parent_of
 from protocol.figures import make_figures
+from protocol.figures import section as figures_section
 from protocol.tables import DETAIL_COLS, PER_RUN_COLS, Writer, _families_text
 from runkeeper.cli import UsageError
 
@@ -220,10 +221,9 @@ def build(runs_dir: str | Path, out_dir: str | Path | None = None, n_boot: int =
     if figures:
         figs, fig_notes = make_figures(out, groups, thresholds, comps, n_boot, aggregates)
         figs += components.figure(out, component_rows)
-        w.files += figs
+        w.files += [f for d in figs for f in (d.png, d.pdf)]
         notes += fig_notes
-        w.md.append("### Figures\n\n" + "\n".join(f"![{Path(f).stem}]({Path(f).name})" for f in figs) + "\n"
-                    + "".join(f"\n- {n}" for n in fig_notes) + ("\n" if fig_notes else ""))
+        w.md.append(figures_section(figs, fig_notes))
     if left_out:
         w.md.append("### Left out\n\n" + "\n".join(f"- {n}" for n in left_out) + "\n")
     if notes:

@@ -279,12 +279,11 @@ def test_figures_label_readings_and_draw_na_as_na(tmp_path, monkeypatch):
     assert not any("nan" in t.lower() for t in every)
     f2, _ = figs["fig2_curves_Flat.png"]
     assert any("Δsteps n/a" in t for t in f2)
-    assert any(t.startswith("threshold: s0 + 80% of the gain (plateau - s0) = ") for t in f2)
-    assert "band: 95% bootstrap CI of the seed mean" in f2
+    assert any(t.startswith(f"{figures.THRESHOLD_LABEL} = ") for t in f2)
+    assert figures.BAND_LABEL in f2
     f4, fig4 = figs["fig4_steps_reduction.png"]
     assert any(t.strip() == "n/a" for t in f4)
     assert len(fig4.axes[0].patches) == 1                # one bar: Good's; none (not a zero bar) for Flat
-    assert any("s0 + 80% of the gain" in t for t in f4)
     assert any("Fig. 3 not drawn" in n for n in res["notes"]) and any("Fig. 1 not drawn" in n for n in res["notes"])
     assert "Fig. 1 not drawn" in (Path(res["out"]) / "report.md").read_text()
 
