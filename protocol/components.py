@@ -143,7 +143,9 @@ def figure(out_dir: Path, table_rows: Sequence[dict]) -> list:
         path = Path(out_dir) / "fig7_components.png"
         figures._save_fig(fig, path)
         plt.close(fig)
-    caption = (f"Fig. 7: {CAPTION}; each panel the Pearson r of the sub-scores over the audited decisions of one "
-               f"(task, H-variant) (runs with an audit trail: {figures.seeds_text(r['runs'] for r in table_rows)}; "
-               f"decisions per panel in table_components), n/a where a term is constant; a description, no test.")
+    caption = ("Fig. 7: are the four sub-scores four signals? Each panel is one (task, H-variant): the Pearson r of "
+               "each pair of the chosen action's clipped z-scores h_hat_k over its audited decisions with beta_t > 0 "
+               f"(sampled, exploratory and SIR picks; {figures.seeds_text(r['runs'] for r in table_rows)} with an "
+               "audit trail, the decisions counted in table_components), n/a where a term is constant; a "
+               "description, no test.")
     return [figures._drawn(path, caption)]

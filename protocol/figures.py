@@ -413,8 +413,9 @@ def audit_figures(out: Path, groups, plt, bins: int = 5) -> list[Drawn]:
                     f"seeds the smallest possible p is {2 / 2 ** n:.3g})." if n >= 2 else
                     "No Wilcoxon test is drawn: with one seed there is no spread across seeds to test.")
             caption = (f"Fig. 1b, {task} {method}: the mean shaping increment lambda alpha_j (gamma psi_j(s') - "
-                       f"psi_j(s)) of each predicate over {bins} phases of training, the mean over "
-                       f"{seeds_text([n])} of the per-seed means. {test}")
+                       f"psi_j(s)) of each predicate over {bins} phases of training, "
+                       + (f"the mean over {n} seeds of the per-seed means" if n >= 2 else "from one seed's audit trail")
+                       + f". {test}")
             path = out / f"fig1b_phi_{task.replace('/', '_')}_{method}.png"
             _save_fig(fig, path)
             plt.close(fig)
