@@ -38,7 +38,10 @@ def read_terms(audit: Path) -> np.ndarray:
     header, rows = None, []
     with open(audit) as fh:
         for line in fh:
-            rec = json.loads(line)
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:        # a killed writer's half-written last line
+                continue
             if rec.get("kind") == "header":
                 header = rec
             elif rec.get("kind") == "decision" and rec.get("branch") in BRANCHES and rec.get("beta", 0) > 0:

@@ -206,7 +206,8 @@ import pytest  # noqa: E402
 SLOW = (
     "test_bench_smoke.py",
     "test_golden.py",
-    "test_resume_format2.py",
+    "test_explain_browser.py",
+    "test_figures.py",
     "test_a2c.py::test_a2c_learns_cartpole",
     "test_a2c.py::test_cli_smoke_every_task",
     "test_a2c.py::test_same_seed_same_run",
@@ -221,7 +222,6 @@ SLOW = (
     "test_dqn_reliability.py::test_sigterm_saves_and_exits_then_the_run_resumes_exactly",
     "test_explain_view.py::test_explain_html_from_a_real_hppo_doorkey_run",
     "test_explain_view.py::test_explain_html_refuses_what_it_cannot_show",
-    "test_explain_view.py::test_the_page_loads_in_a_headless_browser",
     "test_grid.py::test_a_run_outlives_its_killed_grid_without_a_broken_pipe",
     "test_grid.py::test_grid_process_killed_midway_then_restarted",
     "test_grid.py::test_hours_starts_only_the_runs_that_end_in_time_and_the_same_command_starts_the_rest",
