@@ -301,3 +301,23 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if slow.intersection(slow_keys(item)):
             item.add_marker(pytest.mark.slow)
+
+
+def stop_at_first_checkpoint(monkeypatch, argv):
+    """Run until the first checkpoint is due and stop there as SIGTERM would (no sleeping)."""
+    import signal
+
+    import run
+    from runkeeper import keeper as keeper_mod
+    original = keeper_mod.Keeper.maybe_save
+
+    def save_then_stop(self, step, **loop):
+        if step >= self.next_save:
+            self.flag.requested, self.flag.signum = True, signal.SIGTERM
+        return original(self, step, **loop)
+
+    monkeypatch.setattr(keeper_mod.Keeper, "maybe_save", save_then_stop)
+    with pytest.raises(SystemExit) as exc:
+        run.main(argv)
+    assert exc.value.code == 128 + signal.SIGTERM
+    monkeypatch.setattr(keeper_mod.Keeper, "maybe_save", original)

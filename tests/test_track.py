@@ -13,6 +13,7 @@ import pytest
 import run
 from runkeeper.cli import CommonArgs, UsageError
 from runkeeper.track import Tracker, check_capture, png_bytes, tracker_for
+from conftest import stop_at_first_checkpoint
 
 PPO_TINY = ["--num-envs", "2", "--steps-per-update", "64", "--minibatch-size", "32", "--update-epochs", "2"]
 
@@ -158,30 +159,11 @@ def test_png_bytes_decode_to_the_same_pixels():
 
 # ---------------------------------------------------------------- resumption
 
-def _stop_at_first_checkpoint(monkeypatch, argv):
-    """Run until the first checkpoint is due and stop there as SIGTERM would (no sleeping)."""
-    import signal
-
-    from runkeeper import keeper as keeper_mod
-    original = keeper_mod.Keeper.maybe_save
-
-    def save_then_stop(self, step, **loop):
-        if step >= self.next_save:
-            self.flag.requested, self.flag.signum = True, signal.SIGTERM
-        return original(self, step, **loop)
-
-    monkeypatch.setattr(keeper_mod.Keeper, "maybe_save", save_then_stop)
-    with pytest.raises(SystemExit) as exc:
-        run.main(argv)
-    assert exc.value.code == 128 + signal.SIGTERM
-    monkeypatch.setattr(keeper_mod.Keeper, "maybe_save", original)
-
-
 def test_a_resumed_run_has_tensorboard_rows_at_the_steps_of_train_csv(tmp_path, monkeypatch):
     argv = ["--algo", "ppo", "--env", "CartPole-v1", *PPO_TINY, "--total-steps", "512", "--eval-every", "256",
             "--eval-episodes", "2", "--out", str(tmp_path), "--quiet", "--no-early-stop", "--checkpoint-every", "384",
             "--track", "tensorboard"]
-    _stop_at_first_checkpoint(monkeypatch, argv)
+    stop_at_first_checkpoint(monkeypatch, argv)
     assert run.main(argv) == 0                                     # the same command continues it
     folder = tmp_path / "CartPole-v1" / "ppo" / "seed0"
     train = list(csv.DictReader(open(folder / "train.csv")))

@@ -15,6 +15,7 @@ from runkeeper import keeper as keeper_mod
 from runkeeper.checkpoint import load_checkpoint
 from runkeeper.networks import ActorCritic
 from runkeeper.watch import MODEL_FILE, load_model, save_model
+from conftest import stop_at_first_checkpoint
 
 PPO_TINY = ["--num-envs", "2", "--steps-per-update", "64", "--minibatch-size", "32", "--update-epochs", "2"]
 
@@ -92,17 +93,7 @@ def test_watch_replays_dqn_and_sac_final_evaluations(tmp_path, capsys, algo, env
 
 
 def test_an_unfinished_run_is_watched_at_its_checkpoint(tmp_path, monkeypatch, capsys):
-    original = keeper_mod.Keeper.maybe_save
-
-    def save_then_stop(self, step, **loop):
-        if step >= self.next_save:
-            self.flag.requested, self.flag.signum = True, signal.SIGTERM
-        return original(self, step, **loop)
-
-    monkeypatch.setattr(keeper_mod.Keeper, "maybe_save", save_then_stop)
-    with pytest.raises(SystemExit) as exc:
-        run.main(_argv(tmp_path, "ppo", "CartPole-v1", "512", "--checkpoint-every", "256"))
-    assert exc.value.code == 128 + signal.SIGTERM
+    stop_at_first_checkpoint(monkeypatch, _argv(tmp_path, "ppo", "CartPole-v1", "512", "--checkpoint-every", "256"))
     folder = tmp_path / "CartPole-v1" / "ppo" / "seed0"
     assert not (folder / MODEL_FILE).exists() and (folder / "checkpoint.pt").exists()
     capsys.readouterr()
