@@ -113,3 +113,31 @@ def test_plan_precedes_every_run():
         ran_from = json.loads((summary.parent / "config.json").read_text())["git_commit"]
         code = re.sub(r"\+dirty$", "", ran_from)
         assert _is_ancestor(last_plan, code), f"{summary.parent} ran from {ran_from}, which lacks the plan"
+
+
+def test_the_committed_report_rebuilds_byte_for_byte(tmp_path):
+    """results/powered/report is what analyse.py makes of the committed runs, to the byte."""
+    committed = FOLDER / "report"
+    if not committed.is_dir():
+        pytest.skip("no report committed yet")
+    spec = importlib.util.spec_from_file_location("powered_analyse", FOLDER / "analyse.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    runs = tmp_path / "runs"
+    for summary in FOLDER.glob("*/*/seed*/summary.json"):
+        if not _tracked(summary):
+            continue                       # a run of the grid still going, not yet committed
+        dest = runs / summary.parent.relative_to(FOLDER)
+        dest.mkdir(parents=True)
+        for name in ("config.json", "evals.csv", "summary.json"):
+            shutil.copy2(summary.parent / name, dest / name)
+    assert mod.main(["--runs", str(runs), "--out", str(tmp_path / "report")]) == 0
+    for f in sorted(committed.iterdir()):
+        assert (tmp_path / "report" / f.name).read_bytes() == f.read_bytes(), f"{f.name} differs"
+
+
+def _tracked(path: Path) -> bool:
+    if shutil.which("git") is None or not (REPO / ".git").exists():
+        return True
+    return subprocess.run(["git", "-C", str(REPO), "ls-files", "--error-unmatch", str(path.relative_to(REPO))],
+                          capture_output=True).returncode == 0
