@@ -37,7 +37,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from runkeeper.cli import prior_label
+from runkeeper.cli import planned_steps, prior_label
 from runkeeper.files import atomic_write, write_json_atomic
 
 #: eval_steps: the env steps the evaluation simulated (every sub-env steps until the longest episode
@@ -292,12 +292,13 @@ class Run:
         self._last_step, self._last_time = 0, None
         self.sps = 0.0
         self.bar = None
+        steps = planned_steps(args)[0] if hasattr(args, "num_envs") else self.total   # what the run will take
         if not args.quiet and not sys.stderr.isatty():     # a batch job's log: a plain line every 5%
             from runkeeper.track import PlainProgress
-            self.bar = PlainProgress(self.total, f"{args.algo} {task.name} s{args.seed}", sys.stderr)
+            self.bar = PlainProgress(steps, f"{args.algo} {task.name} s{args.seed}", sys.stderr)
         elif not args.quiet:
             from tqdm import tqdm
-            self.bar = tqdm(total=self.total, file=sys.stderr, unit="step", dynamic_ncols=True,
+            self.bar = tqdm(total=steps, file=sys.stderr, unit="step", dynamic_ncols=True,
                             desc=f"{args.algo} {task.name} s{args.seed}")
 
     # ---- timing and training-episode statistics ---------------------------------------------
