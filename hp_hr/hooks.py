@@ -36,22 +36,25 @@ class PriorHook:
         self.device = device
         obs_dim = int(np.prod(obs_space.shape))
         scale = 1.0 / 255.0 if obs_space.dtype == np.uint8 else 1.0
+        unseen = getattr(args, "unseen", "zero")     # --unseen: how unvisited slots read (memory.py)
         if isinstance(action_space, spaces.Discrete):
             self.n_actions = int(action_space.n)
             self.candidates = np.arange(self.n_actions)
             self.memory = HashedMemory(obs_dim, bits=memory_bits, size=memory_size, seed=args.seed + 1,
-                                       obs_scale=scale)
+                                       obs_scale=scale, unseen=unseen)
             # the candidates' half of the slot hash, computed once (scores runs at every decision)
             self._cand_mix = self.memory.action_mix(self.memory.action_keys(self.candidates)[None, :])
         else:
             self.n_actions = None
             self.candidates = None
             self.memory = HashedMemory(obs_dim, bits=memory_bits, size=memory_size, seed=args.seed + 1,
-                                       obs_scale=scale, action_low=action_space.low, action_high=action_space.high)
+                                       obs_scale=scale, action_low=action_space.low, action_high=action_space.high,
+                                       unseen=unseen)
         #: the compiled stages (hp_hr/speed/) under --fast-prior (``compiled`` overrides it), else None:
         #: the numpy reference of this file, memory.py, subscores.py and prior.py runs
         self.fast = None
-        if (getattr(args, "fast_prior", False) if compiled is None else compiled):
+        # the compiled path reads unseen slots as zero only: --unseen shrink runs the reference
+        if (getattr(args, "fast_prior", False) if compiled is None else compiled) and unseen == "zero":
             from hp_hr.speed import available
             if available():
                 from hp_hr.speed.fast import CompiledPath

@@ -17,6 +17,13 @@ Each slot keeps, with exact Welford/Chan updates:
 the violation rate, and the mean spread ``Var_a' Q(s', a')`` of the next state's values (when the
 learner has a Q function; 0 otherwise).  The projection uses its own generator: the memory never
 touches the global random streams, so turning HP on or off changes no other random draw.
+
+How a slot the memory has seen little of is read (``unseen``, ``--unseen``): ``zero`` reads the
+table as it is, so a slot never visited reads count 0 and every statistic 0; ``shrink`` keeps the
+count but reads each statistic as ``(n x + k x_bar) / (n + k)``, pulled towards ``x_bar``, the
+count-weighted mean of that statistic over every transition absorbed so far (running sums kept
+exactly in ``update``), with the prior strength ``k = SHRINK_K``.  An unseen slot then reads the
+visited slots' mean instead of pretending to know that its outcomes are 0.
 """
 from __future__ import annotations
 
@@ -27,6 +34,12 @@ import numpy as np
 _MIX = np.uint64(0x9E3779B97F4A7C15)  # an odd 64-bit constant (golden ratio) for multiplicative hashing
 _MIX2 = np.uint64(0xBF58476D1CE4E5B9)  # a second one (splitmix64's) for the action key
 _ONE, _SHIFT = np.uint64(1), np.uint64(31)
+
+#: the readings of ``--unseen`` (module docstring); ``zero`` is the default
+UNSEEN = ("zero", "shrink")
+#: shrink's prior strength: the global mean counts as one transition, so an unseen slot reads it
+#: exactly while a slot's own statistic already outweighs it after one visit (weight n / (n + 1))
+SHRINK_K = 1.0
 
 
 @dataclass
@@ -47,9 +60,16 @@ class HashedMemory:
     FIELDS = ("count", "delta_mean", "delta_m2", "progress", "violation", "next_qvar")
 
     def __init__(self, obs_dim: int, bits: int = 32, size: int = 2 ** 18, seed: int = 12345,
-                 obs_scale: float = 1.0, action_bins: int = 5, action_low=None, action_high=None):
+                 obs_scale: float = 1.0, action_bins: int = 5, action_low=None, action_high=None,
+                 unseen: str = "zero"):
         if not 1 <= bits <= 62:
             raise ValueError(f"memory bits: expected 1..62, got {bits}")
+        if unseen not in UNSEEN:
+            raise ValueError(f"memory unseen: expected one of {', '.join(UNSEEN)}, got {unseen!r}")
+        self.unseen = unseen
+        #: shrink's running sums over all absorbed transitions, one per table row: the number of
+        #: transitions, then the sums of delta, of M2 (the slots' M2 summed), progress, violation, next_qvar
+        self.sums = np.zeros(len(self.FIELDS), dtype=np.float64) if unseen == "shrink" else None
         rng = np.random.default_rng(seed)
         self.proj = rng.standard_normal((obs_dim, bits)).astype(np.float32)
         self._powers = np.int64(1) << np.arange(bits, dtype=np.int64)
@@ -129,6 +149,13 @@ class HashedMemory:
             mean_v = 0.0 if values is None else batch_mean(values)
             new[row] = old[row] + (mean_v - old[row]) * n_b / n
         t[:, uniq] = new
+        if self.sums is not None:
+            self.sums[0] += len(idx)
+            self.sums[1] += d.sum()
+            self.sums[2] += (new[2] - old[2]).sum()
+            for row, values in ((3, progress), (4, violation), (5, next_qvar)):
+                if values is not None:
+                    self.sums[row] += np.asarray(values, np.float64).sum()
 
     # ---- query -----------------------------------------------------------------------------
     def query(self, obs: np.ndarray, actions: np.ndarray | None,
@@ -147,12 +174,25 @@ class HashedMemory:
         rows = self.table[:, idx]                                            # [6, B, A]
         count = rows[0]
         var = rows[2] / np.maximum(count, 1.0)        # M2 is exactly 0 while count <= 1: variance 0 there
-        return SlotStats(count=count, delta_mean=rows[1], delta_var=var, progress=rows[3],
-                         violation=rows[4], next_qvar=rows[5])
+        stats = [rows[1], var, rows[3], rows[4], rows[5]]
+        if self.sums is not None:                     # shrink: (n x + k x_bar) / (n + k)
+            x_bar = self.sums[1:] / max(self.sums[0], 1.0)   # the M2 sum over N is the slots' mean variance
+            stats = [(count * x + SHRINK_K * xb) / (count + SHRINK_K) for x, xb in zip(stats, x_bar)]
+        return SlotStats(count, *stats)
 
     def state_dict(self) -> dict:
-        return {"table": self.table.copy(), "proj": self.proj.copy()}
+        d = {"table": self.table.copy(), "proj": self.proj.copy()}
+        if self.sums is not None:
+            d["sums"] = self.sums.copy()
+        return d
 
     def load_state_dict(self, d: dict) -> None:
         self.table = np.array(d["table"], dtype=np.float64)
         self.proj = np.array(d["proj"], dtype=np.float32)
+        if self.sums is not None:
+            if "sums" in d:
+                self.sums = np.array(d["sums"], dtype=np.float64)
+            else:                                     # a checkpoint written without shrink: rebuild from the table
+                t, n = self.table, self.table[0]
+                self.sums = np.array([n.sum(), (n * t[1]).sum(), t[2].sum(), (n * t[3]).sum(),
+                                      (n * t[4]).sum(), (n * t[5]).sum()])

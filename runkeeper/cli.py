@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hp_hr import speed
+from hp_hr.memory import UNSEEN
 from hp_hr.potential import check_simplex
 from hp_hr.prior import prior_weights
 from hp_hr.variants import VARIANTS
@@ -206,6 +207,7 @@ class CommonArgs:
     track: str = arg("", "also log to TensorBoard event files in the run folder (tensorboard), or to Weights & Biases synced from them (wandb: pip install wandb)")
     capture_video: bool = arg(False, "record the first episode of each evaluation as mp4 in the run folder's videos/ (tasks that render; needs moviepy)")
     fast_prior: bool = arg(False, "compute the prior on its compiled path (hp_hr/speed/, numba): the numpy reference's numbers, faster; grids and benchmarks pass it")
+    unseen: str = arg("zero", "how the prior's memory reads a (s, a) slot it has seen little of: zero (statistics 0 where unvisited) or shrink (each statistic pulled towards its mean over all transitions, hp_hr/memory.py)")
 
     # filled in by ``resolve``
     weights_v: tuple = arg((), "resolved prior weights", cli=False)
@@ -281,6 +283,8 @@ def resolve(args: CommonArgs, task) -> CommonArgs:
     if args.audit_records < 1:
         raise UsageError(f"--audit-records: must be >= 1, got {args.audit_records}")
     check_threads(args.threads)
+    if args.unseen not in UNSEEN:
+        raise UsageError(f"--unseen: expected one of {', '.join(UNSEEN)}, got {args.unseen!r}")
     resolve_prior_path(args)
     try:
         drop = [d.strip() for d in args.drop.split(",") if d.strip()]
@@ -329,6 +333,10 @@ def resolve_prior_path(args) -> None:
                              f"{speed.ENV} to run the numpy reference")
         print("warning: --fast-prior: numba is not installed, so the prior runs its numpy reference (the same "
               "numbers, slower); pip install -r requirements.txt for the compiled path", file=sys.stderr)
+        args.fast_prior = False
+    if args.fast_prior and args.beta0 > 0 and getattr(args, "unseen", "zero") != "zero":
+        print(f"note: --unseen {args.unseen}: the compiled path reads unseen slots as zero only, so the prior "
+              "runs its numpy reference (--fast-prior is ignored)", file=sys.stderr)
         args.fast_prior = False
 
 

@@ -200,6 +200,11 @@ MUTATIONS = (
     M("tensorboard-wrong-tag", "--track: value_loss not under CleanRL's losses/value_loss",
       "runkeeper/track.py", '"value_loss": "losses/value_loss"', '"value_loss": "losses/v_loss"',
       ("tests/test_track.py::test_tensorboard_event_file_has_the_documented_tags_and_the_csv_numbers",)),
+    # ---- the memory's reading of unseen slots (--unseen shrink) -------------------------------------
+    M("unseen-shrink-drops-the-mean", "--unseen shrink: (n x + k x_bar) / (n + k) without its k x_bar term",
+      "hp_hr/memory.py", "(count * x + SHRINK_K * xb) / (count + SHRINK_K)", "(count * x) / (count + SHRINK_K)",
+      ("tests/test_unseen.py::test_an_unvisited_slot_reads_the_running_means_and_its_count_stays_zero",
+       "tests/test_unseen.py::test_a_visited_slot_moves_towards_the_mean_by_k_over_n_plus_k")),
 )
 
 
