@@ -3,7 +3,8 @@
     python results/powered/analyse.py [--runs results/powered] [--out results/powered/report]
 
 For each of the plan's three pairs: steps-to-80% at the small study's mark (not recomputed from
-these runs), the report's two-sided Welch test, Holm over the pairs that have runs, Δsteps% of the
+these runs), the report's two-sided Welch test, Holm over the plan's three pairs (a pair that has not
+run yet counts as p = 1, the most a complete family could charge the others), Δsteps% of the
 medians with its 95% bootstrap CI, the verdict words (protocol/verdicts.py), the power the seeds
 that ran achieve against the paper's 29.4% with the spreads observed here, and the second reading
 (the first evaluation at or above the mark) beside it. A pair whose seeds are not all finished is
@@ -85,7 +86,9 @@ def verdict_rows(runs: list[dict], rows_plan: list[dict], cut: float, n_boot: in
                      "mean_b": float(np.mean(b)),
                      "d_first_pct": float(vd._reduction(fb, fh)), "d_first_lo": flo, "d_first_hi": fhi,
                      "p_welch_first": st.welch_p(fb, fh), "verdict_first": vd.verdict(flo, fhi, None, 100 * cut)})
-    adjusted = st.holm([r["p_welch_steps"] for r in rows])
+    # Holm over the plan's three pairs: a pair without runs yet counts as p = 1, which gives each
+    # pair that has run the largest adjusted p the complete family could give it (m x its p first)
+    adjusted = st.holm([r["p_welch_steps"] for r in rows] + [1.0] * (len(rows_plan) - len(rows)))[:len(rows)]
     alpha = vd.ALPHA / len(rows_plan)           # the plan's level: Holm's first step over its three pairs
     for r, adj in zip(rows, adjusted):
         r["holm_p_steps"] = float(adj)
