@@ -7,7 +7,8 @@ import random
 import numpy as np
 import torch
 
-PAPER_SEEDS = (0, 7, 13, 21, 42, 63, 84, 123, 207, 999)
+#: the ten evaluation seeds the paper lists (Sec. V-C), in ascending order
+PAPER_SEEDS = tuple(sorted({999, 207, 123, 84, 63, 42, 21, 13, 7, 0}))
 
 
 def seed_everything(seed: int, deterministic: bool = True) -> np.random.Generator:
