@@ -34,6 +34,7 @@ class PriorHook:
         self.prior = HeuristicPrior(args.weights_v)
         self.eta, self.kappa = args.eta, args.kappa
         self.device = device
+        self.last_candidates = None
         obs_dim = int(np.prod(obs_space.shape))
         scale = 1.0 / 255.0 if obs_space.dtype == np.uint8 else 1.0
         unseen = getattr(args, "unseen", "zero")     # --unseen: how unvisited slots read (memory.py)
@@ -80,6 +81,7 @@ class PriorHook:
         """(HP ``[B, A]``, h_hat ``[B, A, 4]``) as float32 tensors on the learner's device, or with
         ``numpy`` as float64 arrays.  ``centre``: ``advantage`` is Q(s, .) ``[B, A]``, and danda's A_hat
         is Q minus its mean over the actions (``subscores.centred_q``; DQN)."""
+        self.last_candidates = candidates        # what the audit's visit count reads (runkeeper/audit.py)
         if self.fast is None or (candidates is not None and self.memory.action_low is None):
             if centre:
                 advantage = centred_q(advantage)

@@ -7,7 +7,8 @@ Training writes ``audit.jsonl`` in the run folder, one JSON object a line:
 * ``decision`` records of a *sampled* action (``branch`` "sample": A2C/PPO's draw from pi', "sir":
   the pick among K candidates, "explore": Alg. 1 l.5's softmax draw): step, a state id (the SimHash
   code of the observation), the chosen action, its base probability pi(a|s) and biased probability
-  pi'(a|s), each component's contribution beta_t * w_k * h_hat_k(s, a), and log Z_s; by Sec. III-D
+  pi'(a|s), each component's contribution beta_t * w_k * h_hat_k(s, a), log Z_s, and ``count``, the
+  memory's visit count of the chosen (s, a) slot (0: the memory had never seen it); by Sec. III-D
   ``log pi'(a|s) - log pi(a|s) = sum_k contribution_k - log Z_s`` exactly;
 * ``decision`` records of Alg. 1 l.6's greedy argmax (``branch`` "greedy"): no probability moved
   there, so the record explains the *margin* of the chosen action a over the runner-up b,
@@ -140,9 +141,10 @@ class AuditLog:
         return self.reward_due(step) or self.trace_reward_due(step) or (self.shaping_on and self.tally is not None)
 
     def decision(self, step: int, state_id: int, action: int, logits: torch.Tensor, h_hat: torch.Tensor,
-                 beta: float, branch: str = "sample", frame=None) -> None:
+                 beta: float, branch: str = "sample", frame=None, count: int | None = None) -> None:
         """Record one sampled decision of sub-env 0: ``logits [A]`` of pi_theta, ``h_hat [A, 4]``; in
-        audit.jsonl when due, in the trace (with ``frame()``, base64 PNG or None) when one runs."""
+        audit.jsonl when due, in the trace (with ``frame()``, base64 PNG or None) when one runs.
+        ``count``: the memory's visit count of the chosen (s, a) slot (0: never visited), or None."""
         d = self.prior.decompose(logits[None], h_hat[None], beta)
         logp = torch.log_softmax(logits.double(), -1)
         a = int(action)
@@ -152,6 +154,8 @@ class AuditLog:
                "p_prior": float((logp[a] + d.log_odds[0, a]).exp()),
                "log_odds": float(d.log_odds[0, a]), "log_z": float(d.log_z[0]),
                "components": dict(zip(COMPONENTS, contrib))}
+        if count is not None:
+            rec["count"] = int(count)
         if self.tally is not None:
             self.tally(rec)
         if step >= self._next_decision:
@@ -162,9 +166,10 @@ class AuditLog:
                          "terms": d.contrib[0].tolist(), **self._trace_extra(step, frame)})
 
     def greedy_decision(self, step: int, state_id: int, action: int, q: np.ndarray, h_hat: np.ndarray,
-                        beta: float, frame=None) -> None:
+                        beta: float, frame=None, count: int | None = None) -> None:
         """Record one argmax decision of sub-env 0 (Alg. 1 l.6): ``q [A]``, ``h_hat [A, 4]``; the named
-        contributions to the margin of the chosen action over the runner-up (see the module doc)."""
+        contributions to the margin of the chosen action over the runner-up (see the module doc), and
+        ``count`` as in ``decision``."""
         q = np.asarray(q, dtype=np.float64)
         contrib = beta * np.asarray(h_hat, dtype=np.float64) * self.prior.w          # [A, 4]
         score = q + contrib.sum(-1)
@@ -178,6 +183,8 @@ class AuditLog:
                "action": a, "beta": float(beta), "runner_up": b, "margin": float(score[a] - score[b]),
                "q_margin": float(q[a] - q[b]), "q_choice": int(np.argmax(q)),
                "components": dict(zip(COMPONENTS, (contrib[a] - contrib[b]).tolist()))}
+        if count is not None:
+            rec["count"] = int(count)
         if self.tally is not None:
             self.tally(rec)
         if step >= self._next_decision:
@@ -318,12 +325,25 @@ class Audit:
             h = torch.as_tensor(np.asarray(h_hat[0].cpu() if isinstance(h_hat, torch.Tensor) else h_hat[0]))
             base = torch.zeros(h.shape[0]) if logits is None else torch.as_tensor(
                 logits[0].cpu() if isinstance(logits, torch.Tensor) else logits[0])
-            self.log.decision(step, self._state(obs), int(action[0]), base, h, beta, branch=branch, frame=self._frame)
+            self.log.decision(step, self._state(obs), int(action[0]), base, h, beta, branch=branch, frame=self._frame,
+                              count=self._count(obs, int(action[0])))
 
     def greedy(self, step: int, obs, action, q: np.ndarray, h_hat: np.ndarray, beta: float) -> None:
         """An argmax decision of sub-env 0 (DQN's Alg. 1 l.6), explained by its margin."""
         if self.log.decision_due(step):
-            self.log.greedy_decision(step, self._state(obs), int(action[0]), q[0], h_hat[0], beta, frame=self._frame)
+            self.log.greedy_decision(step, self._state(obs), int(action[0]), q[0], h_hat[0], beta, frame=self._frame,
+                                     count=self._count(obs, int(action[0])))
+
+    def _count(self, obs, action: int) -> int:
+        """The memory's visit count of sub-env 0's chosen (s, a) slot as the prior just read it (0: the
+        slot was never visited); ``action`` indexes the discrete actions, or the K candidates that
+        the hook scored last (``PriorHook.last_candidates``).  A read of the table: nothing changes."""
+        memory, cand = self.hook.memory, self.hook.last_candidates
+        if cand is None:
+            stats = memory.query(np.asarray(obs)[:1], self.hook.candidates, action_mix=self.hook._cand_mix)
+        else:
+            stats = memory.query(np.asarray(obs)[:1], np.asarray(cand)[:1])
+        return int(stats.count[0, action])
 
     def reward(self, step: int, reward, shaped, psi_s, info: dict, terminated, truncated) -> None:
         """Sub-env 0's shaped reward with its per-predicate increments; ``psi_s`` are the predicates of

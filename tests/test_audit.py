@@ -77,3 +77,35 @@ def test_a_greedy_decision_is_explained_by_its_margin_over_the_runner_up(tmp_pat
     line = explain(tmp_path)[0]
     assert "chose action 1 (right) [greedy: argmax Q + beta HP]" in line
     assert "over runner-up 0 (left)" in line and "the prior changed the choice: Q alone picks 0 (left)" in line
+
+
+def _hook(action_space, seed=0):
+    from types import SimpleNamespace
+
+    from gymnasium import spaces
+
+    from hp_hr.hooks import PriorHook
+    args = SimpleNamespace(weights_v=(0.25, 0.25, 0.25, 0.25), eta=1.0, kappa=0.5, seed=seed, unseen="zero",
+                           fast_prior=False)
+    return PriorHook(args, spaces.Box(-1.0, 1.0, (3,), np.float32), action_space, memory_size=2 ** 12)
+
+
+@pytest.mark.parametrize("continuous", [False, True])
+def test_a_decision_records_the_visit_count_of_the_slot_it_chose(continuous):
+    """``count`` is the memory's count of the chosen (s, a): 0 before any visit, then one per
+    transition absorbed for that action, and the other actions' slots stay at 0."""
+    from gymnasium import spaces
+
+    from runkeeper.audit import Audit
+    hook = _hook(spaces.Box(-1.0, 1.0, (1,), np.float32) if continuous else spaces.Discrete(3))
+    audit = Audit.__new__(Audit)              # only _count is exercised: it reads the hook alone
+    audit.hook = hook
+    obs = np.array([[0.3, -0.2, 0.9]], dtype=np.float32)
+    cand = np.array([[[-0.9], [0.0], [0.9]]]) if continuous else None
+    hook.scores(obs, None, None, np.zeros(1), candidates=cand)
+    assert [audit._count(obs, a) for a in range(3)] == [0, 0, 0]
+    chosen = cand[:, 2] if continuous else np.array([2])
+    for _ in range(3):
+        hook.observe(obs, chosen, np.ones(1), np.ones(1), np.zeros(1), np.zeros(1), np.zeros(1))
+    hook.scores(obs, None, None, np.zeros(1), candidates=cand)
+    assert [audit._count(obs, a) for a in range(3)] == [0, 0, 3]
