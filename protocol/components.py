@@ -9,13 +9,13 @@ and gives, over those decisions:
 
 - the correlation (Pearson) of each pair of clipped z-scores h_hat_k, n/a where a term is constant;
 - the share of each term sitting on the clip (|h_hat_k| = 1);
+- the share of decisions whose chosen (s, a) slot of the hashed memory had never been visited
+  (the record's ``count`` is 0), "not recorded" for audit trails written before records had it;
 - the number of decisions read.
 
 A pair of terms correlating above ``MERGED`` (in absolute value) is named in a warning of report.md:
 there, two of the four named reasons are one signal. DQN's greedy decisions are left out: their
 record explains the margin over the runner-up (differences of h_hat), not the chosen action's terms.
-The audit trail does not record whether the chosen (s, a) slot of the hashed memory had been
-visited, so the share of unvisited slots is not in this table.
 """
 from __future__ import annotations
 
@@ -35,7 +35,13 @@ CLIP_TOL = 1e-9
 
 def read_terms(audit: Path) -> np.ndarray:
     """The decisions' h_hat (rows) of one audit trail, over the terms of NAMES (columns)."""
-    header, rows = None, []
+    return read_decisions(audit)[0]
+
+
+def read_decisions(audit: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(h_hat ``[n, 4]``, the chosen slot's visit count ``[n]``, NaN where not recorded) of the
+    decisions of one audit trail that this table reads."""
+    header, rows, counts = None, [], []
     with open(audit) as fh:
         for line in fh:
             try:
@@ -50,12 +56,17 @@ def read_terms(audit: Path) -> np.ndarray:
                 w = dict(zip(header["components"], header["weights"]))
                 rows.append([rec["components"][k] / (rec["beta"] * w[k]) if w.get(k, 0) > 0 else math.nan
                              for k in NAMES])
-    return np.array(rows, dtype=np.float64).reshape(-1, len(NAMES))
+                counts.append(rec.get("count", math.nan))
+    return np.array(rows, dtype=np.float64).reshape(-1, len(NAMES)), np.array(counts, dtype=np.float64)
 
 
-def summary(terms: np.ndarray) -> dict:
-    """Correlations, clip shares and the count for one (task, method)'s decisions."""
+def summary(terms: np.ndarray, counts: np.ndarray | None = None) -> dict:
+    """Correlations, clip shares, the unvisited share and the number of decisions for one (task,
+    method)'s decisions; ``counts`` are their slots' visit counts (NaN: not recorded)."""
     out: dict = {"decisions": int(len(terms))}
+    recorded = np.asarray([] if counts is None else counts, dtype=np.float64)
+    recorded = recorded[np.isfinite(recorded)]
+    out["unseen"] = float(np.mean(recorded == 0)) if len(recorded) else math.nan
     for i, k in enumerate(NAMES):
         col = terms[:, i]
         ok = np.isfinite(col)
@@ -70,7 +81,7 @@ def summary(terms: np.ndarray) -> dict:
 
 
 PAIRS = [f"r_{a}_{b}" for a, b in itertools.combinations(NAMES, 2)]
-COLS = ["task", "method", "runs", "decisions"] + PAIRS + [f"clip_{k}" for k in NAMES]
+COLS = ["task", "method", "runs", "decisions"] + PAIRS + [f"clip_{k}" for k in NAMES] + ["unseen"]
 
 
 def rows(groups: dict) -> list[dict]:
@@ -80,10 +91,12 @@ def rows(groups: dict) -> list[dict]:
         audits = [Path(r.path) / "audit.jsonl" for r in runs if (Path(r.path) / "audit.jsonl").is_file()]
         if not audits:
             continue
-        terms = np.concatenate([read_terms(a) for a in audits])
+        read = [read_decisions(a) for a in audits]
+        terms = np.concatenate([t for t, _ in read])
         if len(terms) == 0:
             continue
-        out.append({"task": task, "method": method, "runs": len(audits), **summary(terms)})
+        out.append({"task": task, "method": method, "runs": len(audits),
+                    **summary(terms, np.concatenate([c for _, c in read]))})
     return out
 
 
@@ -101,14 +114,17 @@ def warnings(table: Sequence[dict]) -> list[str]:
 
 CAPTION = ("Are the four sub-scores four signals? Over the audited decisions with beta_t > 0 (sampled, "
            "exploratory and SIR picks), the correlation of each pair of clipped z-scores h_hat_k of the chosen "
-           "action, and the share of each on the clip at ±1 (protocol/components.py)")
+           "action, the share of each on the clip at ±1, and the share of decisions whose chosen (s, a) slot the "
+           "memory had never visited (unseen; not recorded in audit trails older than the count field) "
+           "(protocol/components.py)")
 
 
 def table(w, groups: dict) -> tuple[list[dict], list[str]]:
     """``table_components.csv`` / ``.md`` in the report folder; returns (its rows, the warnings)."""
     out = rows(groups)
     if out:
-        w.table("table_components", out, COLS, CAPTION, digits={c: 2 for c in COLS})
+        shown = [{**r, "unseen": "not recorded" if not math.isfinite(r["unseen"]) else r["unseen"]} for r in out]
+        w.table("table_components", shown, COLS, CAPTION, digits={c: 2 for c in COLS})
     return out, warnings(out)
 
 

@@ -49,3 +49,20 @@ def test_a_zero_weight_term_is_not_read():
     h = np.ones((5, 4)) * 0.5
     terms = cp.summary(np.where(np.arange(4) == 2, np.nan, h))
     assert np.isnan(terms["clip_bheda"]) and np.isnan(terms["r_sama_bheda"])
+
+
+def test_the_unseen_share_counts_the_decisions_on_never_visited_slots(tmp_path):
+    rs = np.random.RandomState(2)
+    h = np.clip(rs.normal(size=(8, 4)), -1, 1)
+    path = _audit(tmp_path / "a.jsonl", h, [0.6] * 8)
+    lines = [json.loads(x) for x in path.read_text().splitlines()]
+    counts = iter([0, 3, 0, 1, 7, 0, 2, 5])
+    for rec in lines:
+        if rec["kind"] == "decision":
+            rec["count"] = next(counts)
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    terms, seen = cp.read_decisions(path)
+    assert seen.tolist() == [0, 3, 0, 1, 7, 0, 2, 5]
+    assert cp.summary(terms, seen)["unseen"] == pytest.approx(3 / 8)
+    old = cp.read_decisions(_audit(tmp_path / "old.jsonl", h, [0.6] * 8))        # written before the field
+    assert np.isnan(old[1]).all() and np.isnan(cp.summary(*old)["unseen"])
