@@ -1,7 +1,7 @@
 """The studies a grid can run: the ablations of an H-variant (Sec. IV-G, Sec. VIII-A), the plain
 algos x tasks x seeds grid, and the named protocols of ``--protocol`` (the paper's, the reduced-budget
-replication ``small``, its ``powered`` follow-up, the paper's own tasks ``paper-tasks`` and ``quick``)
-with their tasks, pairs, seeds and budgets.
+replication ``small``, its ``powered`` follow-up, the paper's own tasks ``paper-tasks``, the memory's
+two readings of unvisited slots ``unseen``, and ``quick``) with their tasks, pairs, seeds and budgets.
 """
 from __future__ import annotations
 
@@ -62,6 +62,14 @@ POWERED_SEED_START = 1000
 POWERED_TASKS = {"CartPole-v1": (("dqn", "h-dqn"), 45), "MiniGrid-DoorKey-5x5": (("ppo", "h-ppo"), 17),
                  "LunarLander-v2": (("ppo", "h-ppo"), 18)}
 
+# --protocol unseen: the memory's two readings of an unvisited (s, a) slot (--unseen zero, the
+# default, and shrink; hp_hr/memory.py) on the H-variant of three of the small study's pairs, at its
+# budgets, tagged by the reading; the seeds are the powered study's first five, so that the zero arm
+# repeats the powered runs bit for bit (results/unseen/analyse.py checks it where both are present)
+UNSEEN_TASKS = {"CartPole-v1": "h-dqn", "LunarLander-v2": "h-ppo", "MiniGrid-DoorKey-5x5": "h-ppo"}
+UNSEEN_READINGS = ("zero", "shrink")
+UNSEEN_SEEDS = tuple(range(POWERED_SEED_START, POWERED_SEED_START + 5))
+
 # --protocol paper-tasks: the paper's own tasks for three pairs at the paper's budgets and early
 # stopping (Sec. V-D), the paper's seeds in their order (the first seed of a pair is its base alone
 # when the grid is asked for one seed): task -> (pair, seeds per method)
@@ -112,7 +120,7 @@ def expand(algos: Sequence[str], tasks: Sequence[str], seeds: Sequence[int], fla
     return _dedupe(jobs)
 
 
-PROTOCOLS = ("paper", "small", "powered", "paper-tasks", "quick")
+PROTOCOLS = ("paper", "small", "powered", "paper-tasks", "unseen", "quick")
 
 
 def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], algos: Sequence[str] = (),
@@ -146,6 +154,9 @@ def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], 
     elif name == "paper-tasks":
         plan = {t: ((pair,), ("--early-stop",)) for t, (pair, _) in PAPER_TASKS.items()}
         per_task = {t: PAPER_SEEDS[:n] for t, (_, n) in PAPER_TASKS.items()}
+    elif name == "unseen":
+        plan = {t: ((), small_flags(t, algo)) for t, algo in UNSEEN_TASKS.items()}
+        per_task = {t: UNSEEN_SEEDS for t in UNSEEN_TASKS}
     else:
         raise UsageError(f"--protocol: expected one of {', '.join(PROTOCOLS)}, got {name!r}")
     jobs = []
@@ -156,6 +167,8 @@ def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], 
         if name == "paper" and columns == "all" and any(base == "ppo" for base, _ in pairs):
             methods += [m for m in SECONDARY if m in known[task].algos]
         variants = [(m, "", ()) for m in methods]
+        if name == "unseen":
+            variants = [(UNSEEN_TASKS[task], r, ("--unseen", r)) for r in UNSEEN_READINGS]
         if name == "small" and columns == "all":
             variants += [(m, "", ()) for m in SMALL_TASKS[task]["also"]]
             variants += [(m, "hp-only", ("--lam", "0")) for m in SMALL_TASKS[task]["hp_only"]]
@@ -163,7 +176,7 @@ def protocol_jobs(name: str, seeds: Sequence[int] | None, flags: Sequence[str], 
         for algo, tag, extra in dict.fromkeys(variants):
             if algos and algo not in algos:
                 continue
-            own = small_flags(task, algo) if name in ("small", "powered") else pflags
+            own = small_flags(task, algo) if name in ("small", "powered", "unseen") else pflags
             for seed in (seeds or per_task[task]):
                 task_jobs.append(Job(algo, task, seed, tag, tuple(own) + tuple(flags) + extra))
         if per_task:         # seed by seed, so that a grid stopped part-way leaves both arms the same size

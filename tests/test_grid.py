@@ -567,6 +567,19 @@ def test_quick_protocol_expansion():
     assert {"ppo", "h-ppo"} <= {j.algo for j in jobs if j.task == "CartPole-v1"}
 
 
+def test_unseen_protocol_runs_both_readings_of_each_seed_at_the_small_studys_flags():
+    jobs, _ = studies.protocol_jobs("unseen", None, ())
+    assert len(jobs) == len(studies.UNSEEN_TASKS) * len(studies.UNSEEN_SEEDS) * 2
+    for task, algo in studies.UNSEEN_TASKS.items():
+        mine = [j for j in jobs if j.task == task]
+        assert {j.algo for j in mine} == {algo}
+        # seed by seed, both readings of a seed side by side, each tagged by its reading
+        assert [(j.seed, j.tag) for j in mine] == [(s, r) for s in studies.UNSEEN_SEEDS for r in ("zero", "shrink")]
+        for j in mine:
+            assert j.flags == studies.small_flags(task, algo) + ("--unseen", j.tag)
+    assert min(studies.UNSEEN_SEEDS) == studies.POWERED_SEED_START      # the powered runs' first seeds
+
+
 def test_ray_backend_missing_gives_the_pip_line(fake, tmp_path, monkeypatch):
     if importlib.util.find_spec("ray") is not None:
         pytest.skip("ray is installed; see test_ray_backend_runs_two_tiny_runs")
