@@ -160,6 +160,29 @@ def train_cli(tmp_path, algo, env, *extra, seed=0):
 TIME_COLUMNS = ("wall_s", "sps", "eval_s")
 
 
+def copy_committed_runs(folder, dest, names=("config.json", "evals.csv", "summary.json")) -> None:
+    """Copy the files ``names`` of every run under ``folder`` that git tracks into ``dest`` (same
+    relative paths): the runs a clean clone has, for the tests that rebuild a committed report. A
+    run the grid is still making (untracked) is left out; without git every finished run counts."""
+    import shutil
+    import subprocess
+    from pathlib import Path
+    folder, dest = Path(folder), Path(dest)
+    repo = Path(__file__).resolve().parents[1]
+    tracked = None
+    if shutil.which("git") is not None and (repo / ".git").exists():
+        out = subprocess.run(["git", "-C", str(repo), "ls-files", "--", str(folder.relative_to(repo))],
+                             capture_output=True, text=True).stdout
+        tracked = {repo / line for line in out.splitlines()}
+    for summary in sorted(folder.glob("*/*/seed*/summary.json")):
+        if tracked is not None and summary not in tracked:
+            continue
+        target = dest / summary.parent.relative_to(folder)
+        target.mkdir(parents=True)
+        for name in names:
+            shutil.copy2(summary.parent / name, target / name)
+
+
 def read_csv(path, drop=()):
     """The rows of a run's CSV as dicts, without the columns in ``drop`` (e.g. the time columns)."""
     import csv

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import copy_committed_runs
 from protocol import studies
 from runkeeper.seeding import PAPER_SEEDS
 
@@ -124,20 +125,7 @@ def test_the_committed_report_rebuilds_byte_for_byte(tmp_path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     runs = tmp_path / "runs"
-    for summary in FOLDER.glob("*/*/seed*/summary.json"):
-        if not _tracked(summary):
-            continue                       # a run of the grid still going, not yet committed
-        dest = runs / summary.parent.relative_to(FOLDER)
-        dest.mkdir(parents=True)
-        for name in ("config.json", "evals.csv", "summary.json"):
-            shutil.copy2(summary.parent / name, dest / name)
+    copy_committed_runs(FOLDER, runs)
     assert mod.main(["--runs", str(runs), "--out", str(tmp_path / "report")]) == 0
     for f in sorted(committed.iterdir()):
         assert (tmp_path / "report" / f.name).read_bytes() == f.read_bytes(), f"{f.name} differs"
-
-
-def _tracked(path: Path) -> bool:
-    if shutil.which("git") is None or not (REPO / ".git").exists():
-        return True
-    return subprocess.run(["git", "-C", str(REPO), "ls-files", "--error-unmatch", str(path.relative_to(REPO))],
-                          capture_output=True).returncode == 0
