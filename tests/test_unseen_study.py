@@ -109,3 +109,14 @@ def test_the_committed_causes_table_rebuilds_byte_for_byte(causes, tmp_path):
     assert causes.main(["--out", str(tmp_path)]) == 0
     for name in ("causes.csv", "causes.md", "causes_runs.csv"):
         assert (tmp_path / name).read_bytes() == (FOLDER / "report" / name).read_bytes(), name
+
+
+def test_the_probe_runs_repeat_the_powered_runs(causes):
+    """The probe only reads: where the powered study ran the probe's seed, the probe's run repeated it."""
+    import csv
+    path = FOLDER / "report" / "causes_runs.csv"
+    if not path.is_file():
+        pytest.skip("no causes table committed yet")
+    rows = list(csv.DictReader(path.open()))
+    assert rows and all(int(r["repeats_powered"]) != 0 for r in rows)
+    assert sum(int(r["repeats_powered"]) == 1 for r in rows) >= 2

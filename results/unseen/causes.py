@@ -21,7 +21,7 @@ under each reading with one cause undone:
 - ``no clip``: z;
 - ``visited only``: clip(z) over the decisions whose chosen slot had a visit;
 - ``windowed z``: the raw h_k z-scored against the previous ``WINDOW`` probed decisions only, clipped;
-- ``visited only, windowed z``: both of the last two at once;
+- ``visited only + windowed z``: both of the last two at once;
 - ``no shared variance``: sama without its -Var[delta] (= -eta * violation) and danda without its
   -kappa Var[delta] (= A_hat), z-scored over the run as recorded and clipped; the other terms as run.
 
@@ -51,7 +51,7 @@ PAIRS = [f"r_{a}_{b}" for a, b in itertools.combinations(NAMES, 2)]
 TASKS = {"CartPole-v1": "h-dqn", "LunarLander-v2": "h-ppo", "MiniGrid-DoorKey-5x5": "h-ppo"}
 SEED = 1000
 WINDOW = 100                         # probed decisions (every 25th step of sub-env 0: about 2,500 steps)
-READINGS = ("as run", "no clip", "visited only", "windowed z", "visited only, windowed z", "no shared variance")
+READINGS = ("as run", "no clip", "visited only", "windowed z", "visited only + windowed z", "no shared variance")
 FIELDS = (["step", "action", "beta", "count", "var_delta", "a_hat"] + [f"raw_{k}" for k in NAMES]
           + [f"z_{k}" for k in NAMES])
 COLS = ["task", "reading", "decisions"] + PAIRS
@@ -184,7 +184,7 @@ def readings(cols: dict[str, np.ndarray], eta: float = 1.0, kappa: float = 0.5) 
     visited = cols["count"] > 0
     windowed = _clip(_windowed_z(raw))
     return {"as run": _clip(z), "no clip": z, "visited only": _clip(z)[visited], "windowed z": windowed,
-            "visited only, windowed z": windowed[visited], "no shared variance": shared}
+            "visited only + windowed z": windowed[visited], "no shared variance": shared}
 
 
 def correlations(terms: np.ndarray) -> dict[str, float]:
