@@ -434,14 +434,17 @@ def explain_record(rec: dict, header: dict) -> str:
         pro, con = _signed(rec["components"])
         branch = rec.get("branch", "sample")
         head = f"step {rec['step']:>9}  state {rec['state']}: chose action {name(a)} [{BRANCHES.get(branch, branch)}]"
+        # what the memory knew of the chosen (s, a): a never-visited slot's terms are the memory's defaults
+        seen = "" if "count" not in rec else (f"; memory: (s, a) seen {rec['count']} times" if rec["count"]
+                                              else "; memory: (s, a) never seen")
         if branch == "greedy":
             alone = ("the prior changed the choice: Q alone picks " + name(rec["q_choice"])
                      if rec["q_choice"] != a else "Q alone picks it too")
             return (f"{head}; margin {rec['margin']:+.3f} over runner-up {name(rec['runner_up'])} = Q "
-                    f"{rec['q_margin']:+.3f} + prior (beta {rec['beta']:.3f}), for: {pro}; against: {con}; {alone}")
+                    f"{rec['q_margin']:+.3f} + prior (beta {rec['beta']:.3f}), for: {pro}; against: {con}; {alone}{seen}")
         ratio = rec["p_prior"] / rec["p_base"] if rec["p_base"] > 0 else float("inf")
         return (f"{head}; prior made it x{ratio:.2f} as likely (p {rec['p_base']:.3f} -> {rec['p_prior']:.3f}, "
-                f"beta {rec['beta']:.3f}); for: {pro}; against: {con}; log Z {rec['log_z']:+.3f}")
+                f"beta {rec['beta']:.3f}); for: {pro}; against: {con}; log Z {rec['log_z']:+.3f}{seen}")
     pro, con = _signed(rec["increments"], 4)
     terminal = " (terminal: Phi(s') = 0)" if rec.get("terminated") else ""
     return (f"step {rec['step']:>9}  reward {rec['reward']:+.3f} -> shaped {rec['shaped']:+.4f}{terminal};"

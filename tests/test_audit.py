@@ -109,3 +109,13 @@ def test_a_decision_records_the_visit_count_of_the_slot_it_chose(continuous):
         hook.observe(obs, chosen, np.ones(1), np.ones(1), np.zeros(1), np.zeros(1), np.zeros(1))
     hook.scores(obs, None, None, np.zeros(1), candidates=cand)
     assert [audit._count(obs, a) for a in range(3)] == [0, 0, 3]
+
+
+def test_explain_says_what_the_memory_knew_of_the_chosen_slot(tmp_path):
+    from runkeeper.audit import explain_record
+    header, records = _fill(tmp_path, total=200, max_records=4)
+    rec = next(r for r in records if r["kind"] == "decision")
+    before = explain_record(rec, header)                              # a record written before the field
+    never, twelve = (explain_record({**rec, "count": n}, header) for n in (0, 12))
+    assert twelve.startswith(before) and twelve[len(before):].split()[-2] == "12"
+    assert never.startswith(before) and never != before and not any(c.isdigit() for c in never[len(before):])
