@@ -170,7 +170,9 @@ def markdown(summary: list[dict], compare: list[dict]) -> str:
                      f"{_f(c['p_welch_final'], 3)} |")
     lines += ["", "Δsteps: (zero median - shrink median) / zero median (positive: shrink reaches the mark sooner); "
               "Δfinal: (shrink mean - zero mean) / |zero mean|. Descriptive: five seeds a reading, no Holm family. "
-              "unseen share: decisions whose chosen slot the memory had never visited.", ""]
+              "n/a: too few seeds, or a CI whose resamples include a zero median (a seed that scores above the mark "
+              "at its first evaluation reads 0 steps). unseen share: decisions whose chosen slot the memory had never "
+              "visited.", ""]
     return "\n".join(lines)
 
 
