@@ -208,7 +208,7 @@ def figure(rows: list[dict], out: Path) -> Path | None:
             bx.set_xticks(range(len(UNSEEN_READINGS)), UNSEEN_READINGS)
             bx.set_xlim(-0.6, len(UNSEEN_READINGS) - 0.4)
             bx.set_title("final score")
-        axes[0][0].legend(loc="lower left", frameon=False)
+        axes[0][0].legend(loc="upper right", frameon=False)
         path = out / "fig_unseen.png"
         figures._save_fig(fig, path)
         plt.close(fig)
