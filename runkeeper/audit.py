@@ -435,8 +435,9 @@ def explain_record(rec: dict, header: dict) -> str:
         branch = rec.get("branch", "sample")
         head = f"step {rec['step']:>9}  state {rec['state']}: chose action {name(a)} [{BRANCHES.get(branch, branch)}]"
         # what the memory knew of the chosen (s, a): a never-visited slot's terms are the memory's defaults
-        seen = "" if "count" not in rec else (f"; memory: (s, a) seen {rec['count']} times" if rec["count"]
-                                              else "; memory: (s, a) never seen")
+        n = rec.get("count")
+        seen = "" if n is None else f"; memory: (s, a) seen {n} time{'' if n == 1 else 's'}" if n else \
+            "; memory: (s, a) never seen"
         if branch == "greedy":
             alone = ("the prior changed the choice: Q alone picks " + name(rec["q_choice"])
                      if rec["q_choice"] != a else "Q alone picks it too")

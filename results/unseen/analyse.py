@@ -32,6 +32,7 @@ REPO = HERE.parents[1]
 sys.path.insert(0, str(REPO))
 
 from protocol import components as cp      # noqa: E402
+from protocol.comparisons import _final_change, _mean   # noqa: E402
 from protocol import endpoints as ep       # noqa: E402
 from protocol import stats as st           # noqa: E402
 from protocol import verdicts as vd        # noqa: E402
@@ -102,18 +103,6 @@ def per_run(runs_root: Path) -> list[dict]:
     return out
 
 
-def _mean(xs) -> float:
-    xs = np.asarray([x for x in xs if math.isfinite(x)], dtype=np.float64)
-    return float(xs.mean()) if len(xs) else math.nan
-
-
-def _final_change(b, h, axis=-1):
-    """Δfinal% of the means (higher is better)."""
-    mb = np.mean(b, axis=axis)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return (np.mean(h, axis=axis) - mb) / np.abs(mb) * 100
-
-
 def summaries(rows: list[dict]) -> tuple[list[dict], list[dict]]:
     plan = marks()
     out, comp = [], []
@@ -123,7 +112,7 @@ def summaries(rows: list[dict]) -> tuple[list[dict], list[dict]]:
             if not rs:
                 continue
             finals = [x["final_score"] for x in rs]
-            terms = {c: _mean(x[c] for x in rs) for c in TERM_COLS}
+            terms = {c: _mean([x[c] for x in rs]) for c in TERM_COLS}
             reps = [x["repeats_powered"] for x in rs if math.isfinite(x["repeats_powered"])]
             out.append({"task": task, "reading": reading, "n": len(rs), "mark": plan[task]["threshold"],
                         "steps_median": float(np.median([x["steps_to_80"] for x in rs])),

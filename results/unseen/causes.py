@@ -97,16 +97,12 @@ def _install_probe(rows: list[dict]):
     return remove
 
 
-def _evals_without_time(path: Path) -> list[list[str]]:
-    rows = list(csv.reader(path.open()))
-    keep = [i for i, c in enumerate(rows[0]) if c not in ("wall_s", "sps", "eval_s")]
-    return [[r[i] for i in keep] for r in rows]
-
-
 def record(task: str, out_dir: Path) -> dict:
     """One probe run of ``task``'s H-variant; writes ``out_dir/<task>.csv.gz`` and returns its facts."""
     import run
     from protocol.studies import small_flags
+    sys.path.insert(0, str(HERE))
+    from analyse import _evals          # an evals.csv without its time columns (analyse.py)
     algo, rows = TASKS[task], []
     remove = _install_probe(rows)
     try:
@@ -115,7 +111,7 @@ def record(task: str, out_dir: Path) -> dict:
             assert run.main(argv) == 0, f"the probe run of {task} failed"
             evals = next(Path(tmp).glob(f"*/{algo}/seed{SEED}/evals.csv"))
             powered = REPO / "results" / "powered" / task / algo / f"seed{SEED}" / "evals.csv"
-            repeats = int(_evals_without_time(evals) == _evals_without_time(powered)) if powered.is_file() else -1
+            repeats = int(_evals(evals) == _evals(powered)) if powered.is_file() else -1
     finally:
         remove()
     save(rows, repeats, out_dir / f"{task}.csv.gz")
