@@ -102,18 +102,36 @@ def _is_ancestor(a: str, b: str) -> bool:
 
 def test_plan_precedes_every_run():
     _history_or_skip()
-    plan_commits = _git("log", "--format=%H", "--", "results/powered/PLAN.md").splitlines()
-    assert plan_commits, "PLAN.md is not committed"
-    last_plan = plan_commits[0]
+    plan = _first_commit(FOLDER / "PLAN.md")
+    assert plan, "PLAN.md is not committed"
     for summary in sorted(FOLDER.glob("*/*/seed*/summary.json")):
         added = _first_commit(summary)
         if not added:
             continue        # a run not committed yet is checked once it is
-        assert added != last_plan and _is_ancestor(last_plan, added), \
-            f"{summary.parent} was committed before (or with) the plan's last change"
+        assert added != plan and _is_ancestor(plan, added), f"{summary.parent} was committed before (or with) the plan"
         ran_from = json.loads((summary.parent / "config.json").read_text())["git_commit"]
         code = re.sub(r"\+dirty$", "", ran_from)
-        assert _is_ancestor(last_plan, code), f"{summary.parent} ran from {ran_from}, which lacks the plan"
+        assert _is_ancestor(plan, code), f"{summary.parent} ran from {ran_from}, which lacks the plan"
+
+
+def _plan_numbers(text: str) -> tuple[list[str], set[str]]:
+    """(the table's lines, every number written anywhere) of a PLAN.md text."""
+    return [ln for ln in text.splitlines() if ln.startswith("|")], set(re.findall(r"\d+(?:[.,]\d+)*", text))
+
+
+def test_later_edits_of_the_plan_change_its_wording_only():
+    """Every version of PLAN.md after the one that set the plan has the same table and writes no
+    number that the plan did not: a reworded sentence passes, a changed seed count or mark fails."""
+    _history_or_skip()
+    versions = _git("log", "--format=%H", "--", "results/powered/PLAN.md").splitlines()
+    first_table, first_numbers = _plan_numbers(_git("show", f"{versions[-1]}:results/powered/PLAN.md"))
+    for text in [_git("show", f"{v}:results/powered/PLAN.md") for v in versions[:-1]] + [
+            (FOLDER / "PLAN.md").read_text()]:
+        table, numbers = _plan_numbers(text)
+        assert table == first_table, "the plan's table changed after it was set"
+        assert numbers <= first_numbers, f"numbers the plan did not write: {sorted(numbers - first_numbers)}"
+    edited = (FOLDER / "PLAN.md").read_text().replace("17 | 0.824", "18 | 0.824")
+    assert _plan_numbers(edited)[0] != first_table                   # the check bites on a changed seed count
 
 
 def test_the_committed_report_rebuilds_byte_for_byte(tmp_path):
